@@ -1,0 +1,52 @@
+"""Scripted experts that read privileged simulator state (see ``docs/CONVENTIONS.md``, "Experts").
+
+``make_expert(task_name, env)`` builds a TorchRL policy for an env from ``envs.make_env``. The per-family expert
+modules (``metaworld``, ``adroit``) register their factories when imported; they are imported lazily, on the first
+``make_expert``/``registered_experts`` call, so importing ``envs.experts`` stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from envs.experts.base import (
+    Controller,
+    ControllerFactory,
+    ExpertPolicy,
+    episode_controller_seed,
+    get_sim,
+    make_expert,
+    register_expert,
+    registered_experts,
+)
+
+__all__ = [
+    "Controller",
+    "ControllerFactory",
+    "ExpertPolicy",
+    "episode_controller_seed",
+    "get_sim",
+    "make_expert",
+    "register_expert",
+    "registered_experts",
+]
+
+# Modules that register built-in experts. Adroit is optional only while it is being written: a missing module is
+# skipped, any other import error (a bug inside it, a missing dependency of it) propagates.
+_BUILTIN_EXPERT_MODULES = ("envs.experts.metaworld", "envs.experts.adroit")
+_OPTIONAL_WHILE_MISSING = {"envs.experts.adroit"}
+_loaded = False
+
+
+def _load_builtin_experts() -> None:
+    global _loaded
+    if _loaded:
+        return
+    for name in _BUILTIN_EXPERT_MODULES:
+        try:
+            importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if name in _OPTIONAL_WHILE_MISSING and err.name == name:
+                continue
+            raise
+    _loaded = True
