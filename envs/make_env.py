@@ -1,0 +1,120 @@
+"""``make_env``: one call from a task name to a TorchRL env with RGB, depth, point cloud and camera matrices.
+
+Pipeline: ``MujocoTaskEnv`` (simulator + renderer) -> ``DepthToPointCloud`` (all views fused, world frame) ->
+``CropPointCloud`` (task workspace box) -> ``FarthestPointSample`` (N points) -> drop keys not asked for.
+"""
+
+from __future__ import annotations
+
+import torch
+from torchrl.envs import EnvBase
+from torchrl.envs.transforms import Compose, ExcludeTransform, TransformedEnv
+
+from envs.cameras import as_camera_specs
+from envs.mujoco_task_env import RENDER_KEYS, MujocoSim, MujocoTaskEnv
+from envs.tasks import get_task
+from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample
+
+ALL_OBSERVATIONS = ("agent_pos", "pixels", "depth", "point_cloud", "intrinsics", "extrinsics")
+
+
+def make_env(
+    task: str,
+    cameras=None,
+    image_size: tuple[int, int] = (84, 84),
+    num_points: int = 512,
+    point_cloud_rgb: bool = True,
+    observations=ALL_OBSERVATIONS,
+    seed: int | None = None,
+    device="cpu",
+    max_episode_steps: int | None = None,
+    fps_backend: str = "auto",
+) -> EnvBase:
+    """Build the env of ``task`` (see ``envs.list_tasks()``).
+
+    Args:
+        task: e.g. ``"adroit/door"`` or ``"metaworld/button-press-v3"``.
+        cameras: ``None`` (task default), a camera name, a ``CameraSpec`` or a list of them (V stacked views).
+        image_size: ``(H, W)``.
+        num_points: FPS target N of the point cloud (fused over all cameras, cropped to the workspace box).
+        point_cloud_rgb: ``[N, 6]`` xyz + rgb in [0, 1], else ``[N, 3]``.
+        observations: subset of ``agent_pos, pixels, depth, point_cloud, intrinsics, extrinsics``.
+        seed: episode-seed generator seed (same seed -> same initial states); ``None`` = random.
+        device: device of the output tensors.
+        max_episode_steps: truncation length (``None`` = the task's default, 200).
+        fps_backend: ``"auto"`` (fpsample on CPU, torch on CUDA), ``"fpsample"``, ``"fpsample_exact"``, ``"torch"``.
+
+    Returns:
+        A ``TransformedEnv``; ``env.base_env.sim`` (or ``get_sim(env)``) is the simulator handle, ``env.task``
+        the ``TaskSpec``, ``env.instruction`` the instruction, ``env.set_camera_shift(...)`` moves a camera from
+        the next reset on.
+    """
+    spec = get_task(task)
+    observations = tuple(observations)
+    bad = [k for k in observations if k not in ALL_OBSERVATIONS]
+    if bad:
+        raise ValueError(f"unknown observation keys {bad}; valid: {list(ALL_OBSERVATIONS)}")
+    if "point_cloud" in observations and int(num_points) <= 0:
+        raise ValueError(f"num_points must be positive, got {num_points}")
+    want_pc = "point_cloud" in observations
+    base_keys = [k for k in observations if k != "point_cloud"]
+    if want_pc:
+        base_keys += [k for k in ("depth", "intrinsics", "extrinsics") if k not in base_keys]
+        if point_cloud_rgb and "pixels" not in base_keys:
+            base_keys.append("pixels")
+    sim = _make_sim(spec, seed, max_episode_steps)
+    try:
+        base = MujocoTaskEnv(
+            spec,
+            sim,
+            as_camera_specs(cameras, spec.default_camera),
+            image_size=image_size,
+            observations=tuple(base_keys),
+            seed=seed,
+            max_episode_steps=max_episode_steps,
+            device=device,
+        )
+    except Exception:
+        sim.close()
+        raise
+    transforms = []
+    if want_pc:
+        lo, hi = spec.workspace_box
+        transforms += [
+            DepthToPointCloud(rgb=point_cloud_rgb),
+            CropPointCloud(lo, hi),
+            FarthestPointSample(num_points, backend=fps_backend),
+        ]
+    extra = [k for k in base_keys if k not in observations]
+    if extra:
+        transforms.append(ExcludeTransform(*extra))
+    env = TransformedEnv(base, Compose(*transforms)) if transforms else TransformedEnv(base)
+    return env
+
+
+def _make_sim(spec, seed, max_episode_steps) -> MujocoSim:
+    if spec.suite == "adroit":
+        from envs.adroit import AdroitSim
+
+        return AdroitSim(spec)
+    if spec.suite == "metaworld":
+        from envs.metaworld import MetaWorldSim
+
+        return MetaWorldSim(spec, seed=seed, max_episode_steps=max_episode_steps)
+    raise ValueError(f"no env builder for suite {spec.suite!r}")  # pragma: no cover
+
+
+def get_sim(env: EnvBase) -> MujocoSim:
+    """The simulator handle (``.model``, ``.data``, ``.gym_env``, ``.episode_index``, ``.episode_seed``) of an env
+    built by ``make_env`` (through any number of ``TransformedEnv`` layers)."""
+    inner = env
+    for _ in range(16):
+        if isinstance(inner, MujocoTaskEnv):
+            return inner.sim
+        inner = getattr(inner, "base_env", None)
+        if inner is None:
+            break
+    raise ValueError(f"{type(env).__name__} does not wrap a MujocoTaskEnv (was it built by envs.make_env?)")
+
+
+__all__ = ["ALL_OBSERVATIONS", "RENDER_KEYS", "get_sim", "make_env", "torch"]
