@@ -1,0 +1,271 @@
+"""Atomic, self-describing training checkpoints.
+
+Layout of ``<run_dir>/checkpoints/step_00001000/``::
+
+    weights.safetensors   every trained module (safetensors ``save_model``: shared tensors stored once)
+    ema.safetensors       the EMA copy of the policy model (when EMA is on)
+    state.pt              optimiser, LR scheduler, grad scaler, EMA counter, RNG states (python, numpy, torch,
+                          cuda), batch-source state, step - loaded with ``torch.load(weights_only=True)``
+    meta.json             agent name, step, config fingerprint, fingerprinted fields, full resolved config
+
+A checkpoint is written into a hidden temp directory and renamed into place with ``os.replace``, so a process
+killed at any moment leaves either the previous checkpoints or the new complete one, never a partial one. Only
+the newest ``keep`` checkpoints are kept.
+
+Loading checks the agent name and the config fingerprint first and raises :class:`CheckpointMismatchError`
+naming what differs (e.g. ``train.lr: 0.0001 in checkpoint, 0.0003 now``) before touching any weights.
+"""
+from __future__ import annotations
+
+import json
+import os
+import random
+import re
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.training.config import config_fingerprint, config_to_dict, fingerprint_items
+
+__all__ = [
+    "CheckpointManager",
+    "CheckpointMismatchError",
+    "capture_rng_state",
+    "restore_rng_state",
+    "read_checkpoint_meta",
+    "load_weights",
+]
+
+_STEP_DIR = re.compile(r"^step_(\d{8,})$")
+
+
+class CheckpointMismatchError(ValueError):
+    """The checkpoint belongs to another agent or was trained under an incompatible config."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# RNG state (all plain tensors / ints / lists so state.pt loads with weights_only=True)
+# ---------------------------------------------------------------------------------------------------------------
+
+def capture_rng_state() -> dict[str, Any]:
+    """Snapshot of python, numpy, torch-CPU and every CUDA generator."""
+    np_state = np.random.get_state(legacy=False)
+    return {
+        "python": random.getstate(),
+        "numpy": {
+            "bit_generator": np_state["bit_generator"],
+            "key": torch.from_numpy(np.asarray(np_state["state"]["key"], dtype=np.int64)),
+            "pos": int(np_state["state"]["pos"]),
+            "has_gauss": int(np_state["has_gauss"]),
+            "gauss": float(np_state["gauss"]),
+        },
+        "torch": torch.get_rng_state(),
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+
+
+def restore_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    n = state["numpy"]
+    np.random.set_state({
+        "bit_generator": n["bit_generator"],
+        "state": {"key": n["key"].numpy().astype(np.uint32), "pos": n["pos"]},
+        "has_gauss": n["has_gauss"],
+        "gauss": n["gauss"],
+    })
+    torch.set_rng_state(state["torch"])
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Manager
+# ---------------------------------------------------------------------------------------------------------------
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _fsync_file(path: Path) -> None:
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def read_checkpoint_meta(path: str | Path) -> dict[str, Any]:
+    """The ``meta.json`` of a checkpoint directory."""
+    meta = Path(path) / "meta.json"
+    if not meta.exists():
+        raise FileNotFoundError(f"{path} is not a checkpoint directory (no meta.json)")
+    return json.loads(meta.read_text())
+
+
+class CheckpointManager:
+    """Writes, lists, prunes and verifies the checkpoints of one run.
+
+    Args:
+        directory: where ``step_XXXXXXXX`` folders live (the trainer uses ``<run_dir>/checkpoints``).
+        agent: agent name stored in every checkpoint and required to match on load.
+        config: the resolved run config (a dataclass); its fingerprint must match on load.
+        keep: how many of the newest checkpoints to keep.
+    """
+
+    def __init__(self, directory: str | Path, agent: str, config: Any = None, keep: int = 3) -> None:
+        if keep < 1:
+            raise ValueError(f"keep must be >= 1, got {keep}")
+        self.directory = Path(directory)
+        self.agent = agent
+        self.config = config
+        self.keep = keep
+        self._remove_stale_temp_dirs()
+
+    # -- listing ------------------------------------------------------------------------------------------------
+    def checkpoints(self) -> list[Path]:
+        """Complete checkpoints, oldest first."""
+        if not self.directory.exists():
+            return []
+        found = [(int(m.group(1)), p) for p in self.directory.iterdir()
+                 if (m := _STEP_DIR.match(p.name)) and (p / "meta.json").exists()]
+        return [p for _, p in sorted(found)]
+
+    def latest(self) -> Path | None:
+        ckpts = self.checkpoints()
+        return ckpts[-1] if ckpts else None
+
+    def _remove_stale_temp_dirs(self) -> None:
+        if self.directory.exists():
+            for p in self.directory.iterdir():
+                if p.name.startswith(".tmp-"):
+                    shutil.rmtree(p, ignore_errors=True)
+
+    # -- saving -------------------------------------------------------------------------------------------------
+    def save(self, step: int, modules: nn.Module, state: Mapping[str, Any], ema_model: nn.Module | None = None,
+             extra_meta: Mapping[str, Any] | None = None) -> Path:
+        """Write checkpoint ``step`` atomically and prune old ones; returns its directory."""
+        from safetensors.torch import save_model
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        final = self.directory / f"step_{step:08d}"
+        tmp = self.directory / f".tmp-{final.name}-{os.getpid()}"
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        tmp.mkdir()
+        save_model(modules, str(tmp / "weights.safetensors"))
+        if ema_model is not None:
+            save_model(ema_model, str(tmp / "ema.safetensors"))
+        torch.save(dict(state, step=step), tmp / "state.pt")
+        meta = {
+            "agent": self.agent,
+            "step": step,
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+            "torch": torch.__version__,
+            "has_ema": ema_model is not None,
+            **(dict(extra_meta) if extra_meta else {}),
+        }
+        if self.config is not None:
+            meta["fingerprint"] = config_fingerprint(self.config)
+            meta["fingerprint_items"] = fingerprint_items(self.config)
+            meta["config"] = config_to_dict(self.config)
+        (tmp / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+        for f in tmp.iterdir():
+            _fsync_file(f)
+        _fsync_dir(tmp)
+        if final.exists():  # re-writing the same step (e.g. a resumed run's final checkpoint): swap atomically
+            trash = self.directory / f".tmp-old-{final.name}-{os.getpid()}"
+            os.replace(final, trash)
+            os.replace(tmp, final)
+            shutil.rmtree(trash, ignore_errors=True)
+        else:
+            os.replace(tmp, final)
+        _fsync_dir(self.directory)
+        self._prune()
+        return final
+
+    def _prune(self) -> None:
+        for old in self.checkpoints()[: -self.keep]:
+            shutil.rmtree(old, ignore_errors=True)
+
+    # -- loading ------------------------------------------------------------------------------------------------
+    def verify(self, path: str | Path) -> dict[str, Any]:
+        """Check agent name and config fingerprint; returns the meta. Raises CheckpointMismatchError."""
+        meta = read_checkpoint_meta(path)
+        if meta.get("agent") != self.agent:
+            raise CheckpointMismatchError(
+                f"checkpoint {path} was written by agent {meta.get('agent')!r}, but this run is agent "
+                f"{self.agent!r}; point --run_dir at a run of {self.agent!r} or start a new run dir")
+        if self.config is not None and "fingerprint" in meta:
+            if meta["fingerprint"] != config_fingerprint(self.config):
+                now = fingerprint_items(self.config)
+                then = meta.get("fingerprint_items", {})
+                diffs = [f"{k}: {then.get(k, '<absent>')!r} in checkpoint, {now.get(k, '<absent>')!r} now"
+                         for k in sorted(set(now) | set(then)) if then.get(k, "<absent>") != now.get(k, "<absent>")]
+                raise CheckpointMismatchError(
+                    f"checkpoint {path} was trained under a different config; differing fields: "
+                    + ("; ".join(diffs) or "(fingerprint differs)")
+                    + ". Resume with the original values or start a new run dir.")
+        return meta
+
+    def load(self, path: str | Path, modules: nn.Module, ema_model: nn.Module | None = None,
+             map_location: str | torch.device = "cpu") -> dict[str, Any]:
+        """Verify, then load weights into ``modules`` (and ``ema_model``) and return the ``state.pt`` dict."""
+        from safetensors.torch import load_model
+
+        path = Path(path)
+        meta = self.verify(path)
+        load_model(modules, str(path / "weights.safetensors"), strict=True)
+        if ema_model is not None:
+            if not meta.get("has_ema", False):
+                raise CheckpointMismatchError(f"checkpoint {path} has no EMA weights but this run uses EMA")
+            load_model(ema_model, str(path / "ema.safetensors"), strict=True)
+        return torch.load(path / "state.pt", map_location=map_location, weights_only=True)
+
+
+def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent: str | None = None) -> dict:
+    """Load a checkpoint's policy weights into ``module`` for inference.
+
+    ``which="ema"`` reads ``ema.safetensors`` (the EMA copy of the model), ``"model"`` reads the raw model's
+    entries of ``weights.safetensors``. ``path`` may be a checkpoint or a run dir (its newest checkpoint is used).
+    Returns the checkpoint meta.
+    """
+    from safetensors import safe_open
+    from safetensors.torch import load_file, load_model
+
+    path = Path(path)
+    if not (path / "meta.json").exists():
+        latest = CheckpointManager(path / "checkpoints", agent or "").latest()
+        if latest is None:
+            raise FileNotFoundError(f"no checkpoint in {path} (expected meta.json or checkpoints/step_*)")
+        path = latest
+    meta = read_checkpoint_meta(path)
+    if agent is not None and meta.get("agent") != agent:
+        raise CheckpointMismatchError(f"checkpoint {path} is agent {meta.get('agent')!r}, expected {agent!r}")
+    if which == "ema":
+        if not meta.get("has_ema"):
+            raise FileNotFoundError(f"checkpoint {path} has no EMA weights; use which='model'")
+        load_model(module, str(path / "ema.safetensors"), strict=True)
+    elif which == "model":
+        file = str(path / "weights.safetensors")
+        tensors = load_file(file)
+        with safe_open(file, "pt") as f:
+            aliases = f.metadata() or {}  # dropped duplicate name -> kept name (tied tensors stored once)
+        wanted = [k for k in set(tensors) | set(aliases) if k.startswith("model.")]
+        sub = {k[len("model."):]: tensors[k] if k in tensors else tensors[aliases[k]] for k in wanted}
+        module.load_state_dict(sub, strict=True)
+    else:
+        raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
+    return meta

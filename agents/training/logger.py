@@ -1,0 +1,100 @@
+"""Metrics logging: always a local ``metrics.jsonl`` in the run dir, plus wandb (offline by default).
+
+``WANDB_DIR`` is set to the run dir so wandb's files stay with the run; offline mode never opens a network
+connection (sync later with ``wandb sync <run_dir>/wandb/offline-run-*``). The wandb run id is kept in
+``<run_dir>/wandb_id.txt`` so a resumed run appends to the same wandb run.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from agents.training.config import WandbConfig
+
+__all__ = ["RunLogger"]
+
+
+def _to_python(value: Any) -> Any:
+    if isinstance(value, torch.Tensor):
+        value = value.detach().cpu()
+        return value.item() if value.numel() == 1 else value.tolist()
+    if hasattr(value, "item") and getattr(value, "size", 2) == 1:  # numpy scalars
+        return value.item()
+    return value
+
+
+class RunLogger:
+    """``log(metrics, step)`` to JSONL (+ wandb); ``log_video(path, step)``; ``close()``.
+
+    Args:
+        run_dir: the run directory (``metrics.jsonl`` and ``wandb/`` go there).
+        cfg: wandb settings; ``mode="disabled"`` logs to JSONL only.
+        config: the resolved run config as a dict (sent to wandb's run config).
+    """
+
+    def __init__(self, run_dir: str | Path, cfg: WandbConfig | None = None, config: Mapping[str, Any] | None = None,
+                 jsonl_name: str = "metrics.jsonl") -> None:
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.cfg = cfg or WandbConfig(mode="disabled")
+        self.path = self.run_dir / jsonl_name
+        self._file = open(self.path, "a", buffering=1)
+        self._wandb_run = None
+        if self.cfg.mode != "disabled":
+            self._wandb_run = self._init_wandb(config)
+
+    def _init_wandb(self, config: Mapping[str, Any] | None):
+        os.environ["WANDB_DIR"] = str(self.run_dir.resolve())
+        if self.cfg.mode == "offline":
+            os.environ["WANDB_MODE"] = "offline"
+        os.environ.setdefault("WANDB_SILENT", "true")
+        import wandb
+
+        id_file = self.run_dir / "wandb_id.txt"
+        run_id = id_file.read_text().strip() if id_file.exists() else wandb.util.generate_id()
+        id_file.write_text(run_id + "\n")
+        return wandb.init(
+            project=self.cfg.project, entity=self.cfg.entity, group=self.cfg.group, tags=list(self.cfg.tags),
+            name=self.cfg.name or self.run_dir.name, mode=self.cfg.mode, dir=str(self.run_dir), id=run_id,
+            resume="allow", config=dict(config or {}),
+        )
+
+    def log(self, metrics: Mapping[str, Any], step: int) -> None:
+        clean = {k: _to_python(v) for k, v in metrics.items()}
+        record = {"step": int(step), "time": round(time.time(), 3), **clean}
+        self._file.write(json.dumps(record, default=_json_default) + "\n")
+        if self._wandb_run is not None:
+            self._wandb_run.log({k: v for k, v in clean.items() if isinstance(v, (int, float))}, step=int(step))
+
+    def log_video(self, path: str | Path, step: int, key: str = "eval/video", fps: int = 20) -> None:
+        """Record a saved GIF/MP4 (path in the JSONL; the file itself in wandb)."""
+        self._file.write(json.dumps({"step": int(step), "time": round(time.time(), 3), key: str(path)}) + "\n")
+        if self._wandb_run is not None:
+            import wandb
+
+            self._wandb_run.log({key: wandb.Video(str(path), fps=fps)}, step=int(step))
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.close()
+        if self._wandb_run is not None:
+            self._wandb_run.finish()
+            self._wandb_run = None
+
+    def __enter__(self) -> "RunLogger":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return str(value)

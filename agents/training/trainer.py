@@ -1,0 +1,352 @@
+"""The training loop shared by every agent: AdamW + warm-up/cosine LR, EMA, clipping, AMP, checkpoints, logging.
+
+One step (``step`` = number of optimiser steps already taken, 0-based index of the step being computed)::
+
+    batch = next(batches) -> device
+    loss_module.set_step(step)                      (if the loss has it: auxiliary-loss schedules)
+    out = loss_module(batch)                        TensorDict: loss_* scalars + diagnostics
+    total = sum(out[k] for k starting with "loss_") (non-finite -> NonFiniteLossError, nothing written)
+    backward (GradScaler for fp16), clip grad norm, AdamW step, LR scheduler step, EMA update
+    every log_every: log means of losses/diagnostics, lr, grad_norm, steps/s
+    every eval_every and at the end: evaluate(ema_model) -> dict, logged as eval/*, appended to evals.jsonl
+    every checkpoint_every and at the end: atomic checkpoint (keep the last K)
+
+Evaluation runs under a saved-and-restored RNG state, so evaluating (or not) never changes the training
+trajectory; together with the checkpointed RNG, optimiser, scheduler, EMA and batch-source state this makes a
+killed-and-resumed run bitwise equal to an uninterrupted one on CPU.
+"""
+from __future__ import annotations
+
+import inspect
+import json
+import logging
+import math
+import random
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from agents.training.checkpoint import CheckpointManager, capture_rng_state, restore_rng_state
+from agents.training.config import TrainConfig, save_config
+from agents.training.ema import EMA
+from agents.training.logger import RunLogger
+
+__all__ = ["Trainer", "NonFiniteLossError", "seed_everything", "resolve_device"]
+
+log = logging.getLogger(__name__)
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term or the gradient norm became NaN/inf; the message names the step and the key."""
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU and CUDA). Call it before building the model for reproducible inits."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda when available else cpu; ``cuda`` without a GPU is a clear error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("train.device='cuda' but no CUDA device is available; use 'auto' or 'cpu'")
+    if name not in ("cpu", "cuda"):
+        raise ValueError(f"train.device must be auto|cpu|cuda, got {name!r}")
+    return torch.device(name)
+
+
+def _unique_trainable(*modules: nn.Module) -> list[nn.Parameter]:
+    seen, out = set(), []
+    for m in modules:
+        for p in m.parameters():
+            if p.requires_grad and id(p) not in seen:
+                seen.add(id(p))
+                out.append(p)
+    return out
+
+
+class Trainer:
+    """Trains ``model`` by minimising the ``loss_*`` entries of ``loss_module(batch)``.
+
+    Args:
+        model: the policy network that is evaluated; its EMA copy is ``trainer.ema_model``.
+        loss_module: a ``LossModule`` (usually holding ``model``) returning a TensorDict of ``loss_*`` scalars
+            plus optional scalar diagnostics. Its parameters (e.g. auxiliary world models) are trained too.
+        batches: a batch source (see ``agents.training.batches`` for the resumable protocol).
+        cfg: the ``TrainConfig``.
+        run_dir: where checkpoints, ``metrics.jsonl``, ``evals.jsonl`` and ``config.json`` go.
+        evaluate: ``evaluate(ema_model) -> dict`` (a ``step=`` keyword is passed when it accepts one).
+        logger: a ``RunLogger``; a JSONL-only one is made (and closed) when None.
+        agent: agent name stored in checkpoints (resume refuses another agent's checkpoints).
+        config: the full experiment config (saved with the run and fingerprinted); defaults to ``cfg``.
+    """
+
+    def __init__(self, model: nn.Module, loss_module: nn.Module, batches: Iterable, cfg: TrainConfig,
+                 run_dir: str | Path, evaluate: Callable[..., Mapping[str, Any]] | None = None,
+                 logger: RunLogger | None = None, *, agent: str = "agent", config: Any = None) -> None:
+        if not isinstance(cfg, TrainConfig):
+            raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.device = resolve_device(cfg.device)
+        self.amp = cfg.amp if self.device.type == "cuda" else "none"
+        if cfg.amp != "none" and self.amp == "none":
+            warnings.warn(f"train.amp={cfg.amp!r} ignored: training on CPU", stacklevel=2)
+        seed_everything(cfg.seed)
+
+        self.model = model.to(self.device)
+        self.loss_module = loss_module.to(self.device)
+        self.batches = batches
+        self.evaluate = evaluate
+        self.config = config if config is not None else cfg
+        self._own_logger = logger is None
+        self.logger = logger if logger is not None else RunLogger(self.run_dir)
+
+        self.total_steps = self._total_steps()
+        self.params = _unique_trainable(self.loss_module, self.model)
+        if not self.params:
+            raise ValueError("model and loss_module have no trainable parameters")
+        self.optimizer = torch.optim.AdamW(self.params, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps,
+                                           weight_decay=cfg.weight_decay)
+        from diffusers.optimization import get_scheduler
+
+        self.scheduler = get_scheduler("cosine" if cfg.lr_schedule == "cosine" else "constant_with_warmup",
+                                       self.optimizer, num_warmup_steps=cfg.warmup_steps,
+                                       num_training_steps=self.total_steps)
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp == "fp16")
+        self.ema = (EMA(self.model, power=cfg.ema_power, max_decay=cfg.ema_max_decay, min_decay=cfg.ema_min_decay,
+                        inv_gamma=cfg.ema_inv_gamma) if cfg.ema else None)
+        # ModuleDict only groups references (no copies); safetensors stores tensors shared by both once.
+        self.modules = nn.ModuleDict({"model": self.model, "loss": self.loss_module})
+        self.checkpoints = CheckpointManager(self.run_dir / "checkpoints", agent=agent, config=self.config,
+                                             keep=cfg.keep_checkpoints)
+        self.agent = agent
+        self.step = 0
+        self.epoch = 0
+        self._iterator = None
+        self._window: dict[str, list[torch.Tensor]] = {}
+        self._window_start = (0, time.perf_counter())
+        self.last_eval: dict[str, Any] = {}
+        self.last_metrics: dict[str, float] = {}
+
+    # -------------------------------------------------------------------------------------------------------
+    @property
+    def ema_model(self) -> nn.Module:
+        """The EMA copy of the model (the model itself when EMA is off). Always in eval mode."""
+        return self.ema.model if self.ema is not None else self.model
+
+    def _total_steps(self) -> int:
+        if self.cfg.steps is not None:
+            return self.cfg.steps
+        try:
+            per_epoch = len(self.batches)  # type: ignore[arg-type]
+        except TypeError as e:
+            raise ValueError("train.epochs needs a batch source with len() (batches per epoch); "
+                             "use train.steps for infinite sources") from e
+        return self.cfg.epochs * per_epoch
+
+    # -------------------------------------------------------------------------------------------------------
+    def fit(self) -> dict[str, Any]:
+        """Train to ``total_steps`` (resuming first when ``cfg.resume``); returns final metrics + last eval."""
+        from tqdm.auto import tqdm
+
+        save_config(self.config, self.run_dir)
+        if self.cfg.resume:
+            self.resume()
+        if self.step >= self.total_steps:
+            log.info("run already complete at step %d", self.step)
+            return {"step": self.step, **self.last_metrics, **self.last_eval}
+        bar = tqdm(total=self.total_steps, initial=self.step, disable=not self.cfg.progress_bar,
+                   desc=self.agent, dynamic_ncols=True)
+        self._window_start = (self.step, time.perf_counter())
+        try:
+            while self.step < self.total_steps:
+                losses = self.train_step(self._next_batch())
+                bar.update(1)
+                final = self.step == self.total_steps
+                if self.step % self.cfg.log_every == 0 or final:
+                    metrics = self._flush_window()
+                    bar.set_postfix(loss=f"{metrics.get('loss', float('nan')):.4g}")
+                if final or (self.cfg.eval_every and self.step % self.cfg.eval_every == 0):
+                    self.run_evaluation()
+                if final or self.step % self.cfg.checkpoint_every == 0:
+                    self.save_checkpoint()
+        finally:
+            bar.close()
+            if self._own_logger:
+                self.logger.close()
+        return {"step": self.step, **self.last_metrics, **{f"eval/{k}": v for k, v in self.last_eval.items()}}
+
+    def _next_batch(self):
+        if self._iterator is None:
+            self._iterator = iter(self.batches)
+        try:
+            batch = next(self._iterator)
+        except StopIteration:
+            self.epoch += 1
+            self._iterator = iter(self.batches)
+            try:
+                batch = next(self._iterator)
+            except StopIteration:
+                raise ValueError("the batch source yielded no batches") from None
+        if hasattr(batch, "to"):
+            batch = batch.to(self.device, non_blocking=True)
+        return batch
+
+    def train_step(self, batch) -> dict[str, float]:
+        """One optimiser step; returns the loss terms (floats). Raises NonFiniteLossError before any update."""
+        self.model.train()
+        self.loss_module.train()
+        if hasattr(self.loss_module, "set_step"):
+            self.loss_module.set_step(self.step)
+        autocast = (torch.autocast("cuda", dtype=torch.bfloat16 if self.amp == "bf16" else torch.float16)
+                    if self.amp != "none" else torch.autocast(self.device.type, enabled=False))
+        with autocast:
+            out = self.loss_module(batch)
+        loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
+        if not loss_keys:
+            raise KeyError(f"loss module returned no 'loss_*' entries; got keys {list(out.keys())}")
+        terms = []
+        for k in loss_keys:
+            v = out[k]
+            if v.numel() != 1:
+                raise ValueError(f"{k} has shape {tuple(v.shape)}; every loss_* entry must be a scalar "
+                                 "(reduce inside the loss module)")
+            terms.append(v.float().reshape(()))
+        stacked = torch.stack(terms)
+        values = stacked.detach().cpu()  # one host sync per step: the finiteness check must precede the update
+        if not torch.isfinite(values).all():
+            bad = {k: float(x) for k, x in zip(loss_keys, values.tolist()) if not math.isfinite(x)}
+            raise NonFiniteLossError(
+                f"non-finite loss at step {self.step} (0-based; {self.step} steps completed): {bad}. "
+                "Nothing was updated or written; the last checkpoint is intact.")
+        total = stacked.sum()
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(total).backward()
+        self.scaler.unscale_(self.optimizer)
+        max_norm = self.cfg.grad_clip if self.cfg.grad_clip is not None else float("inf")
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.params, max_norm)
+        if not self.scaler.is_enabled() and not torch.isfinite(grad_norm):
+            raise NonFiniteLossError(
+                f"non-finite gradient norm ({float(grad_norm)}) at step {self.step} (0-based); losses were "
+                f"{dict(zip(loss_keys, values.tolist()))}. Nothing was updated or written.")
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update()
+        self.step += 1
+
+        record = dict(zip(loss_keys, values.unbind()))
+        record["loss"] = values.sum()
+        record["grad_norm"] = grad_norm.detach()
+        for k in out.keys():
+            if isinstance(k, str) and not k.startswith("loss_"):
+                v = out[k]
+                if isinstance(v, torch.Tensor) and v.numel() == 1 and (v.is_floating_point() or v.dtype == torch.bool):
+                    record[k] = v.detach().float().reshape(())
+        for k, v in record.items():
+            self._window.setdefault(k, []).append(v)
+        return dict(zip(loss_keys, values.tolist()))
+
+    def _flush_window(self) -> dict[str, float]:
+        metrics = {k: float(torch.stack([t.float().cpu() for t in v]).mean()) for k, v in self._window.items()}
+        start_step, start_time = self._window_start
+        now = time.perf_counter()
+        metrics["lr"] = self.optimizer.param_groups[0]["lr"]
+        metrics["steps_per_s"] = (self.step - start_step) / max(now - start_time, 1e-9)
+        metrics["epoch"] = self.epoch
+        if self.ema is not None:
+            metrics["ema_decay"] = self.ema.decay()
+        self.logger.log({f"train/{k}": v for k, v in metrics.items()}, step=self.step)
+        self._window = {}
+        self._window_start = (self.step, now)
+        self.last_metrics = {f"train/{k}": v for k, v in metrics.items()}
+        return metrics
+
+    # -------------------------------------------------------------------------------------------------------
+    def run_evaluation(self) -> dict[str, Any]:
+        """Call ``evaluate(ema_model)`` under a restored RNG state; log and append to ``evals.jsonl``."""
+        if self.evaluate is None:
+            return {}
+        rng = capture_rng_state()
+        was_training = self.model.training
+        self.model.eval()
+        try:
+            kwargs = {}
+            try:
+                if "step" in inspect.signature(self.evaluate).parameters:
+                    kwargs["step"] = self.step
+            except (TypeError, ValueError):
+                pass
+            with torch.no_grad():
+                result = dict(self.evaluate(self.ema_model, **kwargs))
+        finally:
+            restore_rng_state(rng)
+            self.model.train(was_training)
+        scalars = {k: v for k, v in result.items() if isinstance(v, (int, float, bool))}
+        self.logger.log({f"eval/{k}": v for k, v in scalars.items()}, step=self.step)
+        if result.get("video"):
+            self.logger.log_video(result["video"], step=self.step)
+        with open(self.run_dir / "evals.jsonl", "a") as f:
+            f.write(json.dumps({"step": self.step, **scalars}) + "\n")
+        self.last_eval = scalars
+        return result
+
+    # -------------------------------------------------------------------------------------------------------
+    def _state(self) -> dict[str, Any]:
+        state = {
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            "rng": capture_rng_state(),
+            "epoch": self.epoch,
+            "batches": self.batches.state_dict() if hasattr(self.batches, "state_dict") else None,
+        }
+        return state
+
+    def save_checkpoint(self) -> Path:
+        path = self.checkpoints.save(self.step, self.modules, self._state(),
+                                     ema_model=self.ema.model if self.ema is not None else None,
+                                     extra_meta={"total_steps": self.total_steps})
+        log.info("checkpoint %s", path)
+        return path
+
+    def resume(self, path: str | Path | None = None) -> bool:
+        """Load the newest (or the given) checkpoint; returns False when there is none (fresh start)."""
+        path = Path(path) if path is not None else self.checkpoints.latest()
+        if path is None:
+            log.info("no checkpoint in %s; starting fresh", self.checkpoints.directory)
+            return False
+        state = self.checkpoints.load(path, self.modules, ema_model=self.ema.model if self.ema else None)
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+        if state.get("batches") is not None:
+            if not hasattr(self.batches, "load_state_dict"):
+                raise TypeError("checkpoint holds a batch-source state but this batch source has no "
+                                "load_state_dict(); use the same kind of source as the original run")
+            self.batches.load_state_dict(state["batches"])
+        elif not hasattr(self.batches, "state_dict"):
+            warnings.warn("the batch source has no state_dict()/load_state_dict(): the resumed run will not see "
+                          "the same batches as an uninterrupted one (see agents/training/batches.py)",
+                          stacklevel=2)
+        self._iterator = None
+        self.epoch = int(state["epoch"])
+        self.step = int(state["step"])
+        restore_rng_state(state["rng"])
+        log.info("resumed from %s at step %d", path, self.step)
+        return True
+
