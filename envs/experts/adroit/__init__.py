@@ -1,0 +1,38 @@
+"""Adroit experts (privileged state), registered with ``envs.experts.register_expert`` on import.
+
+| task | expert | how |
+|---|---|---|
+| ``adroit/relocate`` | :class:`RelocateExpert` | IK grasp over 8 arm joints, lift, carry with the measured grip offset |
+| ``adroit/pen`` | :class:`PenMpcExpert` | sampling MPC (spline plans, ``mujoco.rollout`` on a model copy) |
+
+Factories take ``(task_name, env)`` with ``env`` from ``envs.make_env`` and read the model from its simulator
+handle. ``pen_expert_factory(**planner)`` makes a pen factory with a custom planner budget (tests use it).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+from envs.experts.adroit.pen import PenMpcExpert
+from envs.experts.adroit.relocate import RelocateExpert
+from envs.experts.base import Controller, get_sim, register_expert
+
+__all__ = ["RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
+
+
+def _relocate(task_name: str, env: Any) -> Controller:
+    return RelocateExpert(get_sim(env).model)
+
+
+def _pen(task_name: str, env: Any, **planner: Any) -> Controller:
+    return PenMpcExpert(get_sim(env).model, **planner)
+
+
+def pen_expert_factory(**planner: Any):
+    """A ``(task_name, env) -> PenMpcExpert`` factory with planner settings (``samples=``, ``horizon=``, ...)."""
+    return functools.partial(_pen, **planner)
+
+
+register_expert("adroit/relocate", _relocate)
+register_expert("adroit/pen", _pen)

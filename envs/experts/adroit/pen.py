@@ -1,0 +1,141 @@
+"""Pen expert: sampling model-predictive control on a copy of the MuJoCo model (privileged state).
+
+No scripted re-orientation works for the pen (median needed rotation ~86 deg, tolerance ~18 deg), so each env step
+this expert samples ``samples`` action plans over ``horizon`` env steps around its previous plan, rolls them out on
+a private model copy with ``mujoco.rollout``, refits the plan to the best ones and executes its first action; the
+refitted plan, shifted one step, warm starts the next step.
+
+Plans are cubic-free piecewise-linear splines with ``knots`` knots in normalised action space ``[-1, 1]``. The
+planning model may take coarser physics steps (``plan_substeps`` MuJoCo steps per 0.01 s env step instead of the
+env's 5) -- much cheaper, slightly less accurate; the executed actions always run on the real env.
+
+Cost per rollout step (weighted 1 -> 3 over the horizon): ``(1 - axis alignment) + 3 d + 3000 max(d - 0.02, 0)^2
++ 20 [pen dropped]`` with ``d`` the pen's distance to its zone, plus ``smooth * |plan knot step|^2``.
+Pen pose comes straight from its six joints: the zone is the pen body's rest position, so ``d = |translation|``,
+and its axis is ``R0 Rx(a) Ry(b) e_z``.
+
+Deterministic given the seed passed to :meth:`PenMpcExpert.reset` (numpy ``Generator``, single-threaded rollouts).
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+
+from envs.experts.base import Controller
+from envs.experts.control import site_pose
+
+__all__ = ["PenMpcExpert"]
+
+
+class PenMpcExpert(Controller):
+    """Sampling MPC for ``AdroitHandPen-v1``. Budget: ``samples`` rollouts of ``horizon`` env steps per step."""
+
+    extra_specs = {"plan_cost": (1,)}
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        samples: int = 32,
+        horizon: int = 15,
+        knots: int = 4,
+        noise: float = 0.3,
+        elites: int = 4,
+        iterations: int = 1,
+        plan_substeps: int = 2,
+        smooth: float = 0.05,
+        action_filter: float = 1.0,
+    ):
+        if samples < 2 or horizon < 2 or knots < 2 or not 1 <= elites <= samples:
+            raise ValueError(
+                f"need samples >= 2, horizon >= 2, knots >= 2, 1 <= elites <= samples; got samples={samples}, "
+                f"horizon={horizon}, knots={knots}, elites={elites}"
+            )
+        if not 0.0 < action_filter <= 1.0:
+            raise ValueError(f"action_filter is the low-pass weight of the new action, in (0, 1]; got {action_filter}")
+        self.samples, self.horizon, self.knots = samples, horizon, knots
+        self.noise, self.elites, self.iterations = noise, elites, iterations
+        self.smooth, self.action_filter = smooth, action_filter
+        self.frame_skip = 5
+        self.plan_substeps = plan_substeps
+        self.plan_model = copy.deepcopy(model)
+        self.plan_model.opt.timestep = model.opt.timestep * self.frame_skip / plan_substeps
+        self.plan_data = mujoco.MjData(self.plan_model)
+        self.nu = model.nu
+        lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+        self.ctrl_mean, self.ctrl_half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        self.state = np.zeros(mujoco.mj_stateSize(model, self.spec))
+        pen_joints = [model.joint(n) for n in ("OBJTx", "OBJTy", "OBJTz", "OBJRx", "OBJRy")]
+        self.pen_qadr = np.array([int(j.qposadr[0]) for j in pen_joints])
+        body = model.body("Object")
+        r0 = np.zeros(9)
+        mujoco.mju_quat2Mat(r0, body.quat)
+        self.r0 = r0.reshape(3, 3)
+        # Interpolation matrix: plan actions [H, nu] = W [H, K] @ knots [K, nu] (piecewise linear in time).
+        t = np.linspace(0.0, knots - 1, horizon)
+        self.interp = np.maximum(0.0, 1.0 - np.abs(t[:, None] - np.arange(knots)[None, :]))
+        self.weights = np.linspace(1.0, 3.0, horizon)
+
+    def reset(self, sim: Any, seed: int) -> None:
+        m, d = sim.model, sim.data
+        self.rng = np.random.default_rng(seed)
+        top, _ = site_pose(m, d, "target_top")
+        bottom, _ = site_pose(m, d, "target_bottom")
+        goal = (top - bottom) / np.linalg.norm(top - bottom)
+        self.goal_local = self.r0.T @ goal  # desired axis in the pen body's rest frame
+        self.plan = np.zeros((self.knots, self.nu))
+        self.prev_action = None
+        self.last_cost = 0.0
+
+    def _costs(self, qpos: np.ndarray) -> np.ndarray:
+        """Stage costs ``[N, H]`` from planning-model positions ``[N, H, nq]`` (one per env step)."""
+        t = qpos[..., self.pen_qadr[:3]]
+        a, b = qpos[..., self.pen_qadr[3]], qpos[..., self.pen_qadr[4]]
+        axis = np.stack([np.sin(b), -np.sin(a) * np.cos(b), np.cos(a) * np.cos(b)], axis=-1)
+        align = axis @ self.goal_local
+        dist = np.linalg.norm(t, axis=-1)
+        z = 0.25 + (t @ self.r0.T)[..., 2]
+        cost = (1.0 - align) + 3.0 * dist + 3000.0 * np.maximum(dist - 0.02, 0.0) ** 2 + 20.0 * (z < 0.075)
+        return cost
+
+    def _evaluate(self, plans: np.ndarray) -> np.ndarray:
+        """Total cost ``[N]`` of knot plans ``[N, K, nu]`` rolled out from the saved state."""
+        actions = np.clip(np.einsum("hk,nku->nhu", self.interp, plans), -1.0, 1.0)
+        ctrl = self.ctrl_mean + actions * self.ctrl_half
+        ctrl = np.repeat(ctrl, self.plan_substeps, axis=1)  # [N, H * substeps, nu]
+        states, _ = mujoco.rollout.rollout(self.plan_model, self.plan_data, self.state[None], ctrl)
+        qpos = states[:, self.plan_substeps - 1 :: self.plan_substeps, 1 : 1 + self.plan_model.nq]
+        cost = self._costs(qpos) @ self.weights
+        steps = np.diff(plans, axis=1)
+        return cost + self.smooth * np.square(steps).sum(axis=(1, 2))
+
+    def act(self, sim: Any) -> np.ndarray:
+        m, d = sim.model, sim.data
+        mujoco.mj_getState(m, d, self.state, self.spec)
+        mean = self.plan
+        for _ in range(self.iterations):
+            eps = self.rng.normal(0.0, self.noise, size=(self.samples - 1, self.knots, self.nu))
+            plans = np.clip(np.concatenate([mean[None], mean[None] + eps]), -1.0, 1.0)
+            costs = self._evaluate(plans)
+            order = np.argsort(costs, kind="stable")
+            best = plans[order[0]]
+            mean = plans[order[: self.elites]].mean(axis=0) if self.elites > 1 else best
+            self.last_cost = float(costs[order[0]])
+        self.plan = best
+        action = np.clip(self.interp[0] @ best, -1.0, 1.0)
+        if self.prev_action is not None and self.action_filter < 1.0:
+            action = self.action_filter * action + (1.0 - self.action_filter) * self.prev_action
+        self.prev_action = action
+        # Warm start: shift the plan one env step along the spline (knot spacing = (H-1)/(K-1) steps).
+        shift = (self.knots - 1) / (self.horizon - 1)
+        grid = np.arange(self.knots) + shift
+        self.plan = np.stack([np.interp(grid, np.arange(self.knots), best[:, j]) for j in range(self.nu)], axis=1)
+        return action.astype(np.float32)
+
+    def extras(self) -> dict[str, np.ndarray]:
+        return {"plan_cost": np.array([self.last_cost], dtype=np.float32)}
