@@ -23,7 +23,7 @@ frames, ``Tp`` actions, one next frame), so a sampler would have to fetch all ``
 clouds/images and drop most of them -- that over-fetch is a large part of why ``SliceSampler`` is slow here.
 ``WindowSampler`` precomputes the valid starts once and gathers each key group with ``index_select`` from
 whole-dataset tensors (kept in memory, optionally on the training device): ~90x faster for a DP3-shaped
-batch on the project CPU
+batch on the project CPU.
 (``benchmarks/sampler_speed.py``).
 """
 
