@@ -1,0 +1,1 @@
+"""Diffusion agents: policy, normaliser, receding-horizon execution, agent builders (import from submodules)."""

@@ -1,0 +1,1 @@
+"""Noise networks (import from submodules, e.g. ``agents.networks.conditional_unet1d``)."""

@@ -1,0 +1,223 @@
+"""Conv1D UNet noise network with FiLM conditioning (Diffusion Policy / DP3).
+
+The network denoises an action sequence ``[B, T, A]`` given a diffusion step ``[B]`` and a global conditioning
+vector ``[B, C]`` (the observation encoding). Layout, as in Chi et al. 2023 and DP3:
+
+    down:  for each width in down_dims: ResBlock, ResBlock, then a stride-2 conv (except at the last width)
+    mid:   two ResBlocks at the last width
+    up:    for each width in reversed(down_dims[:-1]): ResBlock(skip concat), ResBlock, transposed-conv x2
+    final: Conv1dBlock, 1x1 conv back to the action dim
+
+So the sequence is down-sampled ``len(down_dims) - 1`` times and the horizon must be a multiple of
+``2 ** (len(down_dims) - 1)`` (horizon 4 works with three widths).
+
+Speed: at DP3's horizon 4 the deepest levels run on sequences of length 1 and 2, where most taps of a size-5
+"same" convolution only ever see zero padding. ``fast_short_conv=True`` (default) drops those taps (exactly the same
+math: the dropped products are with zeros) and runs length-1 convolutions as a matrix product; PyTorch's CPU
+convolution is slow for such tiny lengths. ``fast_short_conv=False`` gives the plain reference formulation.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def trimmed_taps(weight: torch.Tensor, length: int) -> tuple[torch.Tensor, int]:
+    """The taps of a 'same' kernel ``[C_out, C_in, k]`` that can touch real samples of a length-``length`` input.
+
+    Returns ``(weight[:, :, half - used : half + used + 1], used)`` with ``used = min(half, length - 1)``, contiguous.
+    """
+    half = weight.shape[-1] // 2
+    used = min(half, length - 1)
+    if used == half:
+        return weight, half
+    return weight[:, :, half - used: half + used + 1].contiguous(), used
+
+
+def short_conv1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, used: int) -> torch.Tensor:
+    """Stride-1 'same' conv of ``x [B, C_in, L]`` with an (already trimmed) kernel of ``2 * used + 1`` taps.
+
+    Taps further than ``L - 1`` from the centre multiply zero padding at every output position, so a kernel
+    trimmed by :func:`trimmed_taps` gives exactly ``F.conv1d(x, full_weight, bias, padding=k // 2)``. A single tap
+    (length 1) runs as a matrix product, which PyTorch's CPU convolution does much more slowly.
+    """
+    if used == 0:
+        return F.linear(x.transpose(1, 2), weight[:, :, 0], bias).transpose(1, 2)
+    return F.conv1d(x, weight, bias, padding=used)
+
+
+class SameConv1d(nn.Conv1d):
+    """Stride-1 'same' Conv1d that skips padding-only taps on short inputs (same parameters and state_dict).
+
+    Without gradients (sampling) the trimmed kernels are cached and rebuilt only when the weight changes
+    (its in-place version counter moves, e.g. after an optimiser step or ``load_state_dict``).
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, fast: bool = True):
+        if kernel_size % 2 != 1:
+            raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}")
+        super().__init__(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        self.fast = fast
+        self._tap_cache: dict[int, tuple[int, torch.Tensor, torch.Tensor, int]] = {}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        half = self.kernel_size[0] // 2
+        length = x.shape[-1]
+        if not self.fast or length > half:
+            self._tap_cache.clear()
+            return super().forward(x)
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            weight, used = trimmed_taps(self.weight, length)
+            return short_conv1d(x, weight, self.bias, used)
+        hit = self._tap_cache.get(length)
+        if (hit is None or hit[0] != self.weight._version or hit[1] is not self.weight
+                or hit[2].device != self.weight.device or hit[2].dtype != self.weight.dtype):
+            weight, used = trimmed_taps(self.weight.detach(), length)
+            if used == 0:
+                weight = weight[:, :, :1].contiguous()
+            hit = (self.weight._version, self.weight, weight, used)
+            self._tap_cache[length] = hit
+        return short_conv1d(x, hit[2], self.bias, hit[3])
+
+
+class SinusoidalPosEmb(nn.Module):
+    """Diffusion step ``[B]`` -> sinusoidal embedding ``[B, dim]``."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim % 2 != 0 or dim < 4:
+            raise ValueError(f"diffusion step embedding dim must be even and >= 4, got {dim}")
+        self.dim = dim
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        freqs = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000) / (half - 1)))
+        arg = t.float()[:, None] * freqs[None, :]
+        return torch.cat([arg.sin(), arg.cos()], dim=-1)
+
+
+class Conv1dBlock(nn.Sequential):
+    """Conv1d -> GroupNorm -> Mish, ``[B, C_in, T] -> [B, C_out, T]``."""
+
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int, fast: bool = True):
+        super().__init__(SameConv1d(c_in, c_out, kernel_size, fast), nn.GroupNorm(n_groups, c_out), nn.Mish())
+
+
+class ConditionalResidualBlock1D(nn.Module):
+    """Two Conv1dBlocks with FiLM (per-channel scale and bias from the condition) after the first one."""
+
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int, fast: bool = True):
+        super().__init__()
+        self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups, fast)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups, fast)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
+        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.c_out = c_out
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.block1(x)
+        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        h = self.block2(scale * h + bias)
+        return h + self.residual(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """Noise network ``(sample [B, T, A], timestep [B], global_cond [B, C]) -> [B, T, A]``.
+
+    Args:
+        input_dim: action dim A.
+        global_cond_dim: conditioning dim C (``n_obs_steps * per-frame feature dim``).
+        diffusion_step_embed_dim: sinusoidal step-embedding size (128 in DP/DP3).
+        down_dims: channel widths per level, e.g. (128, 256, 384) quick / (512, 1024, 2048) paper.
+        kernel_size: conv kernel (5), odd.
+        n_groups: GroupNorm groups (8); must divide every width.
+        fast_short_conv: skip zero-padding-only taps on short sequences (same math, faster on CPU).
+    """
+
+    def __init__(
+        self,
+        input_dim: int,
+        global_cond_dim: int,
+        diffusion_step_embed_dim: int = 128,
+        down_dims: tuple[int, ...] = (128, 256, 384),
+        kernel_size: int = 5,
+        n_groups: int = 8,
+        fast_short_conv: bool = True,
+    ):
+        super().__init__()
+        down_dims = tuple(int(d) for d in down_dims)
+        if len(down_dims) < 1:
+            raise ValueError("down_dims must name at least one width")
+        bad = [d for d in down_dims if d % n_groups != 0]
+        if bad:
+            raise ValueError(f"every down_dims width must be divisible by n_groups={n_groups}; {bad} are not")
+        self.input_dim = input_dim
+        self.down_dims = down_dims
+        self.n_downsamples = len(down_dims) - 1
+        dsed = diffusion_step_embed_dim
+        self.step_encoder = nn.Sequential(
+            SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
+        )
+        cond_dim = dsed + global_cond_dim
+        k, g, f = kernel_size, n_groups, fast_short_conv
+        widths = (input_dim,) + down_dims
+        in_out = list(zip(widths[:-1], widths[1:]))
+
+        self.down_modules = nn.ModuleList()
+        for i, (c_in, c_out) in enumerate(in_out):
+            last = i == len(in_out) - 1
+            self.down_modules.append(nn.ModuleList([
+                ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g, f),
+                ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f),
+                nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+            ]))
+        mid = down_dims[-1]
+        self.mid_modules = nn.ModuleList([
+            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f),
+            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f),
+        ])
+        self.up_modules = nn.ModuleList()
+        for c_in, c_out in reversed(in_out[1:]):
+            self.up_modules.append(nn.ModuleList([
+                ConditionalResidualBlock1D(c_out * 2, c_in, cond_dim, k, g, f),
+                ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f),
+                nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
+            ]))
+        start = down_dims[0]
+        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f), nn.Conv1d(start, input_dim, 1))
+
+    def check_horizon(self, horizon: int) -> None:
+        """Raise ValueError unless the UNet can down- and up-sample a sequence of this length exactly."""
+        factor = 2 ** self.n_downsamples
+        if horizon < 1 or horizon % factor != 0:
+            raise ValueError(
+                f"horizon {horizon} is not supported by a UNet with down_dims={self.down_dims}: it down-samples "
+                f"{self.n_downsamples} times, so the horizon must be a positive multiple of {factor}"
+            )
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, global_cond: torch.Tensor) -> torch.Tensor:
+        if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
+            raise ValueError(f"sample must be [B, T, {self.input_dim}], got {tuple(sample.shape)}")
+        self.check_horizon(sample.shape[1])
+        batch = sample.shape[0]
+        if not torch.is_tensor(timestep):
+            timestep = torch.tensor([timestep], device=sample.device)
+        timestep = timestep.to(sample.device).reshape(-1).expand(batch)
+        cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
+
+        x = sample.transpose(1, 2)  # [B, A, T]
+        skips = []
+        for res1, res2, down in self.down_modules:
+            x = res2(res1(x, cond), cond)
+            skips.append(x)
+            x = down(x)
+        for res in self.mid_modules:
+            x = res(x, cond)
+        for res1, res2, up in self.up_modules:
+            x = torch.cat([x, skips.pop()], dim=1)
+            x = up(res2(res1(x, cond), cond))
+        return self.final_conv(x).transpose(1, 2)
