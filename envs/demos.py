@@ -42,6 +42,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from envs.experts.base import get_sim
+
 __all__ = ["DemoDataset", "collect_demos", "replay_episode", "demo_cache_dir", "demo_cache_key", "longest_success_run"]
 
 FORMAT_VERSION = 1
@@ -492,8 +494,9 @@ def replay_episode(
         )
         if traj.shape[0] != actions.shape[0]:
             raise RuntimeError(f"replay stopped after {traj.shape[0]} of {actions.shape[0]} actions")
-        if int(env.sim.episode_seed) != int(episode_seed):
-            raise RuntimeError(f"replay started from episode seed {env.sim.episode_seed}, wanted {episode_seed}")
+        started = int(get_sim(env).episode_seed)
+        if started != int(episode_seed):
+            raise RuntimeError(f"replay started from episode seed {started}, wanted {episode_seed}")
         rows = _episode_rows(traj, obs_keys, [], episode=0)
     finally:
         env.close()

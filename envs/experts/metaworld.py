@@ -15,6 +15,7 @@ true goal, even in goal-hidden env variants: experts are privileged.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -75,7 +76,9 @@ class MetaWorldScriptedController(Controller):
     def act(self, sim: Any) -> np.ndarray:
         obs = self.observation(sim)
         self._previous_frame = obs[:18].copy()
-        action = np.asarray(self.policy.get_action(obs), dtype=np.float32)
+        with warnings.catch_warnings():  # the shipped policies warn that their gains exceed [-1, 1]; we clip
+            warnings.simplefilter("ignore", UserWarning)
+            action = np.asarray(self.policy.get_action(obs), dtype=np.float32)
         return np.clip(action, -1.0, 1.0)
 
 
