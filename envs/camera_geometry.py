@@ -96,7 +96,7 @@ def transform_points(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """Apply a 4x4 rigid transform ``[..., 4, 4]`` to points ``[..., *P, 3]`` (P any number of point dims)."""
     rot = pose[..., :3, :3]
     trans = pose[..., :3, 3]
-    extra = points.dim() - rot.dim()  # point dims between the batch dims and xyz
+    extra = (points.dim() - 1) - (rot.dim() - 2)  # point dims between the batch dims and xyz
     for _ in range(extra):
         rot = rot.unsqueeze(-3)
         trans = trans.unsqueeze(-2)

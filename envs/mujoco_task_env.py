@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -119,6 +120,7 @@ class MujocoTaskEnv(EnvBase):
         self._make_specs()
         self._set_seed(seed)
         if self._renders:  # fail now, not at the first reset, for a camera that can't be honoured
+            mujoco.mj_forward(sim.model, sim.data)  # camera poses of the initial state
             self._view_poses()
 
     # ------------------------------------------------------------------ cameras
@@ -189,7 +191,7 @@ class MujocoTaskEnv(EnvBase):
         new = list(cameras)
         new[camera_index] = dataclasses.replace(cameras[camera_index], **changes)  # validates in __post_init__
         if self._renders:
-            self._view_poses(new)  # raises ValueError for an impossible pose
+            self._view_poses(new)  # raises ValueError for an impossible pose (checked in the current state)
         self._pending_cameras = new
         return new[camera_index]
 
