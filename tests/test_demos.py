@@ -1,0 +1,172 @@
+"""Demonstrations: layout, disk round trip in a fresh process, determinism, cache reuse, corruption, replay."""
+
+import json
+import os
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+import envs.demos as demos
+from envs.demos import DemoDataset, collect_demos, replay_episode
+from envs.window_sampler import WindowSampler
+
+torch.set_num_threads(1)
+warnings.filterwarnings("ignore", category=UserWarning)
+
+TASK = "metaworld/button-press-v3"  # first success ~step 60, then held
+STEPS = 75
+STATE_KWARGS = {"observations": ("agent_pos",), "max_episode_steps": STEPS}
+RENDER_KWARGS = {"observations": ("agent_pos", "pixels", "point_cloud"), "image_size": (32, 32), "num_points": 64,
+                 "max_episode_steps": STEPS}
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("demo_cache")
+
+
+@pytest.fixture(scope="module")
+def state_demos(cache):
+    return collect_demos(TASK, 2, seed=0, env_kwargs=STATE_KWARGS, cache_dir=cache, progress=False)
+
+
+def test_layout_follows_the_conventions(state_demos):
+    ds = state_demos
+    d = ds.data
+    assert len(ds) == 2 * (STEPS + 1) and ds.episode_lengths == [STEPS, STEPS]
+    assert d["episode"].tolist() == [0] * (STEPS + 1) + [1] * (STEPS + 1)
+    assert d["step"].tolist() == list(range(STEPS + 1)) * 2
+    term = d["is_terminal_obs"].reshape(-1)
+    assert term.nonzero().reshape(-1).tolist() == [STEPS, 2 * STEPS + 1]
+    assert (d["action"][term] == 0).all() and (d["reward"][term] == 0).all()
+    assert d["action"].shape == (len(ds), 4) and d["agent_pos"].shape == (len(ds), 4)
+    assert d["success"].dtype == torch.bool
+    ep = ds.episode(0)
+    assert not ep["success"][0] and ep["success"][-1]  # success reached by the actions, stored on o_{t+1}
+    meta = ds.metadata
+    assert meta["config"]["task"] == TASK and meta["attempts"] == 2 and len(meta["episode_seeds"]) == 2
+    assert all(e["longest_success_run"] >= 5 for e in meta["episodes"])
+    # the sampler reads it directly
+    batch = WindowSampler(ds, n_obs_steps=2, horizon=8, keys=("agent_pos",), batch_size=4).sample()
+    assert batch["obs", "agent_pos"].shape == (4, 2, 4) and batch["action"].shape == (4, 8, 4)
+    assert len(ds.replay_buffer(batch_size=3).sample()) == 3
+
+
+def test_next_observation_is_the_next_row(state_demos):
+    """Re-running the stored actions from the stored seed reproduces every row (incl. the final observation)."""
+    ds = state_demos
+    rows = replay_episode(TASK, ds.episode_seeds[1], ds.actions(1), env_kwargs=STATE_KWARGS)
+    ep = ds.episode(1)
+    assert torch.equal(rows["agent_pos"], ep["agent_pos"])
+    assert torch.equal(rows["success"], ep["success"])
+    assert torch.equal(rows["reward"], ep["reward"])
+
+
+def test_cache_reuse_does_not_recollect(state_demos, cache, monkeypatch):
+    def boom(*args, **kwargs):
+        raise AssertionError("collected again instead of reusing the cache")
+
+    monkeypatch.setattr(demos, "_collect_into", boom)
+    again = collect_demos(TASK, 2, seed=0, env_kwargs=STATE_KWARGS, cache_dir=cache, progress=False)
+    assert again.path == state_demos.path
+    with pytest.raises(AssertionError, match="collected again"):  # a different key does collect
+        collect_demos(TASK, 2, seed=1, env_kwargs=STATE_KWARGS, cache_dir=cache, progress=False)
+
+
+def test_same_seed_same_demos_in_another_cache_and_env_var(state_demos, tmp_path, monkeypatch):
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path))
+    other = collect_demos(TASK, 2, seed=0, env_kwargs=STATE_KWARGS, progress=False)
+    assert other.path.is_relative_to(tmp_path / "demos")
+    assert other.path.name == state_demos.path.name  # same key
+    assert (other.data == state_demos.data).all()
+
+
+def test_round_trip_in_a_fresh_process(state_demos):
+    code = (
+        "import sys, torch; from envs.demos import DemoDataset; "
+        "ds = DemoDataset.load(sys.argv[1]); "
+        "print(len(ds), ds.num_episodes, float(ds.data['action'].sum()), ds.episode_seeds[1])"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = subprocess.run([sys.executable, "-c", code, str(state_demos.path)], capture_output=True, text=True,
+                         env=env, cwd=REPO, timeout=120)
+    assert out.returncode == 0, out.stderr
+    n, eps, total, seed = out.stdout.split()[-4:]
+    assert int(n) == len(state_demos) and int(eps) == 2 and int(seed) == state_demos.episode_seeds[1]
+    assert float(total) == pytest.approx(float(state_demos.data["action"].sum()), rel=1e-6)
+
+
+def _copy(ds, tmp_path):
+    import shutil
+
+    dst = tmp_path / "copy"
+    shutil.copytree(ds.path, dst)
+    return dst
+
+
+def test_corrupt_caches_give_clear_errors(state_demos, tmp_path):
+    path = _copy(state_demos, tmp_path)
+    DemoDataset.load(path)  # the copy itself is fine
+    action_file = path / "storage" / "action.memmap"
+    raw = action_file.read_bytes()
+    action_file.write_bytes(raw[: len(raw) // 2])  # truncated
+    with pytest.raises(ValueError, match=r"action\.memmap.*truncated.*rebuild=True"):
+        DemoDataset.load(path)
+    garbled = bytearray(raw)
+    garbled[8:16] = b"\x7f" * 8  # same size, wrong values
+    action_file.write_bytes(bytes(garbled))
+    with pytest.raises(ValueError, match="checksum"):
+        DemoDataset.load(path)
+    action_file.unlink()
+    with pytest.raises(FileNotFoundError, match=r"action\.memmap is missing"):
+        DemoDataset.load(path)
+    (path / "metadata.json").write_text("{not json")
+    with pytest.raises(ValueError, match=r"metadata\.json is unreadable"):
+        DemoDataset.load(path)
+    (path / "metadata.json").unlink()
+    with pytest.raises(FileNotFoundError, match="metadata"):
+        DemoDataset.load(path)
+
+
+def test_corrupt_cache_is_never_overwritten_silently_and_rebuild_fixes_it(tmp_path):
+    kwargs = dict(env_kwargs={**STATE_KWARGS, "max_episode_steps": 65}, cache_dir=tmp_path, progress=False)
+    ds = collect_demos(TASK, 1, seed=3, **kwargs)
+    meta = json.loads((ds.path / "metadata.json").read_text())
+    (ds.path / "storage" / "step.memmap").write_bytes(b"")
+    with pytest.raises(ValueError, match="step.memmap"):
+        collect_demos(TASK, 1, seed=3, **kwargs)
+    fixed = collect_demos(TASK, 1, seed=3, rebuild=True, **kwargs)
+    assert fixed.path == ds.path and fixed.metadata["checksum"] == meta["checksum"]
+    assert not [p for p in ds.path.parent.iterdir() if p.name.startswith(".")]  # no temp folders left
+
+
+def test_not_enough_successes_raises_with_counts(tmp_path):
+    with pytest.raises(RuntimeError, match="only 0 of 2 expert episodes succeeded"):
+        collect_demos(TASK, 1, seed=0, env_kwargs={**STATE_KWARGS, "max_episode_steps": 30}, cache_dir=tmp_path,
+                      max_attempts=2, progress=False)
+    assert not [p for p in (tmp_path / TASK.replace("/", "__")).iterdir()]  # nothing half-written
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError, match="num_episodes"):
+        collect_demos(TASK, 0, cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="seed"):
+        collect_demos(TASK, 1, env_kwargs={"seed": 3}, cache_dir=tmp_path)
+    with pytest.raises(ValueError, match="max_attempts"):
+        collect_demos(TASK, 3, max_attempts=2, cache_dir=tmp_path)
+
+
+def test_rendered_demos_replay_to_identical_observations(tmp_path):
+    """Pixels and point clouds are stored per row and re-render exactly from (seed, actions)."""
+    ds = collect_demos(TASK, 1, seed=0, env_kwargs=RENDER_KWARGS, cache_dir=tmp_path, progress=False)
+    assert ds.data["pixels"].shape == (STEPS + 1, 32, 32, 3) and ds.data["pixels"].dtype == torch.uint8
+    assert ds.data["point_cloud"].shape == (STEPS + 1, 64, 6)
+    rows = ds.replay(0)
+    ep = ds.episode(0)
+    for key in ("pixels", "point_cloud", "agent_pos"):
+        assert torch.equal(rows[key], ep[key].as_subclass(torch.Tensor)), key
