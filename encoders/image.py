@@ -91,6 +91,15 @@ class ImageEncoder(nn.Module):
         if pool not in ("spatial_softmax", "avg"):
             raise ValueError(f"pool must be 'spatial_softmax' or 'avg', got {pool!r}")
         self.crop_shape = tuple(crop_shape) if crop_shape is not None else None
+        if pool == "spatial_softmax" and self.crop_shape is not None:
+            h, w = self.crop_shape
+            for _ in range(5):  # the trunk halves the resolution five times
+                h, w = (h - 1) // 2 + 1, (w - 1) // 2 + 1
+            if h * w == 1:
+                raise ValueError(
+                    f"crop_shape {self.crop_shape} gives a 1x1 feature map, where a spatial softmax has no gradient; "
+                    "use crops of at least 33 pixels on one side or pool='avg'"
+                )
         self.trunk = ResNet18GN()
         c = self.trunk.out_channels
         if pool == "avg":

@@ -135,6 +135,7 @@ class ConditionalUnet1D(nn.Module):
         down_dims: channel widths per level, e.g. (128, 256, 384) quick / (512, 1024, 2048) paper.
         kernel_size: conv kernel (5), odd.
         n_groups: GroupNorm groups (8); must divide every width.
+        blocks_per_level: residual blocks per level and in the middle: 2 (DP/DP3) or 1 (a lighter UNet).
         fast_short_conv: skip zero-padding-only taps on short sequences (same math, faster on CPU).
     """
 
@@ -147,8 +148,11 @@ class ConditionalUnet1D(nn.Module):
         kernel_size: int = 5,
         n_groups: int = 8,
         fast_short_conv: bool = True,
+        blocks_per_level: int = 2,
     ):
         super().__init__()
+        if blocks_per_level not in (1, 2):
+            raise ValueError(f"blocks_per_level must be 1 (DP3's simple UNet) or 2, got {blocks_per_level}")
         down_dims = tuple(int(d) for d in down_dims)
         if len(down_dims) < 1:
             raise ValueError("down_dims must name at least one width")
@@ -172,19 +176,18 @@ class ConditionalUnet1D(nn.Module):
             last = i == len(in_out) - 1
             self.down_modules.append(nn.ModuleList([
                 ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g, f),
-                ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f),
+                ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f) if blocks_per_level == 2 else None,
                 nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
             ]))
         mid = down_dims[-1]
         self.mid_modules = nn.ModuleList([
-            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f),
-            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f),
+            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f) for _ in range(blocks_per_level)
         ])
         self.up_modules = nn.ModuleList()
         for c_in, c_out in reversed(in_out[1:]):
             self.up_modules.append(nn.ModuleList([
                 ConditionalResidualBlock1D(c_out * 2, c_in, cond_dim, k, g, f),
-                ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f),
+                ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f) if blocks_per_level == 2 else None,
                 nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
             ]))
         start = down_dims[0]
@@ -212,12 +215,14 @@ class ConditionalUnet1D(nn.Module):
         x = sample.transpose(1, 2)  # [B, A, T]
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res2(res1(x, cond), cond)
+            x = res1(x, cond)
+            x = res2(x, cond) if res2 is not None else x
             skips.append(x)
             x = down(x)
         for res in self.mid_modules:
             x = res(x, cond)
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = up(res2(res1(x, cond), cond))
+            x = res1(x, cond)
+            x = up(res2(x, cond) if res2 is not None else x)
         return self.final_conv(x).transpose(1, 2)

@@ -1,0 +1,95 @@
+"""Diffusion Policy (Chi et al. 2023), CNN variant: ResNet-18 (GroupNorm) image encoder + state MLP + Conv1D UNet.
+
+Same parts as :mod:`agents.dp3`, with the point-cloud encoder swapped for :class:`encoders.image.ImageEncoder`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.dp3 import obs_shapes
+from agents.losses.diffusion_loss import DiffusionLoss
+from agents.networks.conditional_unet1d import ConditionalUnet1D
+from agents.normalizer import MinMaxNormalizer
+from encoders.image import ImageEncoder
+from encoders.observation import ObservationEncoder
+from encoders.state import StateEncoder
+
+
+@dataclass
+class DPConfig:
+    """Diffusion Policy settings. ``DPConfig.paper()``: horizon 16, To 2, Ta 8, UNet 512/1024/2048, epsilon
+    prediction; ``DPConfig.quick()``: the simple UNet (128/256/384, one block per level) for CPU runs."""
+
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+    image_key: str = "pixels"
+    state_key: str = "agent_pos"
+    crop_ratio: float = 0.9               # random (train) / centre (eval) crop, as a fraction of H and W
+    image_out_dim: int = 64
+    image_pool: str = "spatial_softmax"
+    state_hidden_dims: tuple[int, ...] = (64, 64)
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    diffusion_step_embed_dim: int = 128
+    blocks_per_level: int = 2             # residual blocks per UNet level (1 in DP3's simple_dp3)
+    kernel_size: int = 5
+    n_groups: int = 8
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    prediction_type: str = "epsilon"
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    fast_short_conv: bool = True
+
+    def __post_init__(self):
+        self.down_dims = tuple(self.down_dims)
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor != 0:
+            raise ValueError(f"horizon {self.horizon} must be a multiple of {factor} for down_dims {self.down_dims}")
+        if not (1 <= self.n_obs_steps and 1 <= self.n_action_steps
+                and self.n_obs_steps - 1 + self.n_action_steps <= self.horizon):
+            raise ValueError(f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={self.n_obs_steps}, "
+                             f"Ta={self.n_action_steps}, Tp={self.horizon}")
+        if not 0.0 < self.crop_ratio <= 1.0:
+            raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}")
+        if self.image_pool not in ("spatial_softmax", "avg"):
+            raise ValueError(f"image_pool must be 'spatial_softmax' or 'avg', got {self.image_pool!r}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "DPConfig":
+        return replace(cls(), **overrides)
+
+    @classmethod
+    def quick(cls, **overrides) -> "DPConfig":
+        return replace(cls(down_dims=(128, 256, 384), blocks_per_level=1), **overrides)
+
+
+def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
+                  batch_dims: int = 0) -> tuple[DiffusionPolicy, DiffusionLoss]:
+    """Build a Diffusion Policy and its loss; ``obs_spec_or_shapes`` gives ``pixels`` ``(H, W, 3)`` or
+    ``(V, H, W, 3)`` and ``agent_pos`` ``(S,)``. Fit normalisers with ``policy.fit_normalizers(demos)``."""
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.image_key, cfg.state_key], batch_dims)
+    img, state = shapes[cfg.image_key], shapes[cfg.state_key]
+    if len(img) not in (3, 4) or img[-1] != 3:
+        raise ValueError(f"image shape must be (H, W, 3) or (V, H, W, 3), got {img}")
+    crop = (max(1, int(img[-3] * cfg.crop_ratio)), max(1, int(img[-2] * cfg.crop_ratio)))
+    encoder = ObservationEncoder(
+        {
+            cfg.image_key: ImageEncoder(crop if cfg.crop_ratio < 1 else None, cfg.image_out_dim, cfg.image_pool),
+            cfg.state_key: StateEncoder(state[-1], cfg.state_hidden_dims),
+        },
+        shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer({cfg.state_key: state[-1]}),
+    )
+    net = ConditionalUnet1D(action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims,
+                            cfg.kernel_size, cfg.n_groups, fast_short_conv=cfg.fast_short_conv,
+                            blocks_per_level=cfg.blocks_per_level)
+    policy = DiffusionPolicy(
+        encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
+        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
+        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
+    )
+    return policy, DiffusionLoss(policy)

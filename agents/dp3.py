@@ -1,0 +1,142 @@
+"""DP3 (3D Diffusion Policy, Ze et al. 2024): point-cloud + state encoders, Conv1D UNet, diffusion loss.
+
+Build from the parts without editing the framework, e.g. a DP3 variant with a bigger state MLP::
+
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.losses.diffusion_loss import DiffusionLoss
+    from agents.networks.conditional_unet1d import ConditionalUnet1D
+    from agents.normalizer import MinMaxNormalizer
+    from encoders.observation import ObservationEncoder
+    from encoders.point_cloud import PointCloudEncoder
+    from encoders.state import StateEncoder
+
+    enc = ObservationEncoder(
+        {"point_cloud": PointCloudEncoder(3, 64), "agent_pos": StateEncoder(24, (128, 128))},
+        shapes={"point_cloud": (512, 3), "agent_pos": (24,)}, n_obs_steps=2,
+        normalizer=MinMaxNormalizer({"agent_pos": 24}),
+    )
+    net = ConditionalUnet1D(26, enc.out_dim, down_dims=(128, 256, 384))
+    policy = DiffusionPolicy(enc, net, action_dim=26, horizon=4, n_obs_steps=2, n_action_steps=3,
+                             prediction_type="sample")
+    loss = DiffusionLoss(policy)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+
+from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.losses.diffusion_loss import DiffusionLoss
+from agents.networks.conditional_unet1d import ConditionalUnet1D
+from agents.normalizer import MinMaxNormalizer
+from encoders.observation import ObservationEncoder
+from encoders.point_cloud import PointCloudEncoder
+from encoders.state import StateEncoder
+
+
+@dataclass
+class DP3Config:
+    """DP3 settings. ``DP3Config.paper()`` follows DP3's Adroit config; ``DP3Config.quick()`` its small UNet."""
+
+    horizon: int = 4                      # Tp: predicted actions per chunk
+    n_obs_steps: int = 2                  # To: observation frames conditioning a chunk
+    n_action_steps: int = 3               # Ta: actions executed per chunk
+    point_cloud_key: str = "point_cloud"
+    state_key: str = "agent_pos"
+    use_pc_color: bool = False            # xyz (3) or xyzrgb (6) into the point encoder
+    normalize_point_cloud: bool = False   # min-max normalise xyz (DP3 does; the crop box already bounds it)
+    pc_out_dim: int = 64
+    pc_hidden_dims: tuple[int, ...] = (64, 128, 256)
+    state_hidden_dims: tuple[int, ...] = (64, 64)
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    diffusion_step_embed_dim: int = 128
+    blocks_per_level: int = 2             # residual blocks per UNet level (1 in DP3's simple_dp3)
+    kernel_size: int = 5
+    n_groups: int = 8
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    prediction_type: str = "sample"
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+    fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
+    point_features_key: str | None = None  # e.g. "point_features" to expose per-point features (DP4)
+    extra: dict = field(default_factory=dict)  # free-form notes for recipes; unused here
+
+    def __post_init__(self):
+        self.down_dims = tuple(self.down_dims)
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+        factor = 2 ** (len(self.down_dims) - 1)
+        if self.horizon % factor != 0:
+            raise ValueError(f"horizon {self.horizon} must be a multiple of {factor} for down_dims {self.down_dims}")
+        if not (1 <= self.n_obs_steps and 1 <= self.n_action_steps
+                and self.n_obs_steps - 1 + self.n_action_steps <= self.horizon):
+            raise ValueError(
+                f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={self.n_obs_steps}, "
+                f"Ta={self.n_action_steps}, Tp={self.horizon}"
+            )
+        if any(d % self.n_groups for d in self.down_dims):
+            raise ValueError(f"down_dims {self.down_dims} must be divisible by n_groups={self.n_groups}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "DP3Config":
+        """DP3's Adroit settings: UNet 512/1024/2048, horizon 4, To 2, Ta 3, DDIM 10 of 100, sample prediction."""
+        return replace(cls(), **overrides)
+
+    @classmethod
+    def quick(cls, **overrides) -> "DP3Config":
+        """DP3's simple_dp3 UNet (128/256/384, one residual block per level, 7.46M params) for CPU runs."""
+        return replace(cls(down_dims=(128, 256, 384), blocks_per_level=1), **overrides)
+
+
+def _shape(obs_spec_or_shapes, key: str) -> tuple[int, ...]:
+    if isinstance(obs_spec_or_shapes, Mapping) and key in obs_spec_or_shapes and not hasattr(
+        obs_spec_or_shapes[key], "shape"
+    ):
+        return tuple(obs_spec_or_shapes[key])
+    try:
+        entry = obs_spec_or_shapes[key]
+    except KeyError:
+        raise KeyError(f"observation {key!r} not found; available: {list(obs_spec_or_shapes.keys())}") from None
+    shape = tuple(entry.shape) if hasattr(entry, "shape") else tuple(entry)
+    return shape
+
+
+def obs_shapes(obs_spec_or_shapes, keys, batch_dims: int = 0) -> dict[str, tuple[int, ...]]:
+    """Per-step shapes ``{key: shape}`` from an env ``observation_spec`` (drop ``batch_dims`` leading dims) or a
+    dict of shapes."""
+    return {k: _shape(obs_spec_or_shapes, k)[batch_dims:] for k in keys}
+
+
+def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
+                   batch_dims: int = 0) -> tuple[DiffusionPolicy, DiffusionLoss]:
+    """Build a DP3 policy and its loss. ``obs_spec_or_shapes``: ``env.observation_spec`` or
+    ``{"point_cloud": (N, 3 or 6), "agent_pos": (S,)}``; ``batch_dims``: env batch dims to drop from the spec.
+    Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``."""
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key], batch_dims)
+    pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
+    channels = 6 if cfg.use_pc_color else 3
+    if len(pc_shape) != 2 or pc_shape[1] < channels:
+        raise ValueError(f"point cloud shape must be (N, >= {channels}), got {pc_shape}")
+    norm_dims = {cfg.state_key: state_shape[-1]}
+    if cfg.normalize_point_cloud:
+        norm_dims[cfg.point_cloud_key] = 3
+    encoder = ObservationEncoder(
+        {
+            cfg.point_cloud_key: PointCloudEncoder(channels, cfg.pc_out_dim, cfg.pc_hidden_dims),
+            cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims),
+        },
+        shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
+        point_features_key=cfg.point_features_key, point_features_from=cfg.point_cloud_key,
+    )
+    net = ConditionalUnet1D(
+        action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
+        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,
+    )
+    policy = DiffusionPolicy(
+        encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
+        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
+        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
+    )
+    return policy, DiffusionLoss(policy)

@@ -1,0 +1,86 @@
+"""Shapes and behaviour of the point-cloud, state, image and composed observation encoders."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from agents.normalizer import MinMaxNormalizer
+from encoders.image import ImageEncoder
+from encoders.observation import ObservationEncoder
+from encoders.point_cloud import PointCloudEncoder
+from encoders.state import StateEncoder
+
+torch.set_num_threads(1)
+
+
+def test_point_cloud_encoder_pooled_and_per_point():
+    enc = PointCloudEncoder(3, 64)
+    pts = torch.randn(5, 128, 6)  # xyzrgb into an xyz encoder: colour is ignored
+    per_point, pooled = enc.forward_points(pts)
+    assert per_point.shape == (5, 128, 256) and pooled.shape == (5, 64)
+    assert torch.allclose(enc(pts), pooled)
+    assert torch.allclose(enc(pts[..., :3]), pooled)
+    # max-pool: invariant to point order
+    perm = torch.randperm(128)
+    assert torch.allclose(enc(pts[:, perm]), pooled, atol=1e-5)
+    with pytest.raises(ValueError, match="point cloud"):
+        PointCloudEncoder(6, 64)(torch.randn(2, 10, 3))
+
+
+def test_state_encoder():
+    enc = StateEncoder(24, (64, 64))
+    assert enc(torch.randn(3, 2, 24)).shape == (3, 2, 64)
+    with pytest.raises(ValueError, match="state"):
+        enc(torch.randn(3, 23))
+
+
+def test_image_encoder_crop_train_random_eval_centre():
+    torch.manual_seed(0)
+    enc = ImageEncoder(crop_shape=(28, 28), out_dim=16, pool="avg")
+    imgs = torch.randint(0, 256, (2, 3, 32, 32, 3), dtype=torch.uint8)  # [B, V, H, W, 3]
+    assert enc(imgs).shape == (2, 3, 16)
+    x = torch.arange(2 * 3 * 32 * 32, dtype=torch.float32).reshape(2, 3, 32, 32)
+    enc.eval()
+    centre = enc.crop(x)
+    assert torch.equal(centre, x[:, :, 2:30, 2:30])
+    enc.train()
+    crops = torch.stack([enc.crop(x) for _ in range(20)])
+    assert crops.shape[1:] == (2, 3, 28, 28)
+    assert not all(torch.equal(c, crops[0]) for c in crops)  # random offsets in training
+    c = crops[0, 0, 0]  # each crop is a contiguous window of its image
+    top, left = divmod(int(c[0, 0].item()), 32)
+    assert torch.equal(c, x[0, 0, top: top + 28, left: left + 28])
+    enc.eval()
+    assert torch.allclose(enc(imgs), enc(imgs))
+
+
+def _obs_encoder(**kw):
+    norm = MinMaxNormalizer({"agent_pos": 4})
+    encoders = {"point_cloud": PointCloudEncoder(3, 8), "agent_pos": StateEncoder(4, (16, 16))}
+    return ObservationEncoder(encoders, {"point_cloud": (32, 6), "agent_pos": (4,)}, n_obs_steps=2,
+                              normalizer=norm, **kw)
+
+
+def test_observation_encoder_condition_layout_and_point_features():
+    enc = _obs_encoder(point_features_key="point_features")
+    assert enc.frame_dim == 24 and enc.out_dim == 48
+    td = TensorDict({("obs", "point_cloud"): torch.randn(3, 2, 32, 6), ("obs", "agent_pos"): torch.randn(3, 2, 4)},
+                    [3])
+    enc(td)
+    cond = td["condition"]
+    assert cond.shape == (3, 48) and td["point_features"].shape == (3, 2, 32, 256)
+    # oldest frame first, keys in order: [pc_0, state_0, pc_1, state_1]
+    pc1 = enc.encoders["point_cloud"](td["obs", "point_cloud"][:, 1])
+    assert torch.allclose(cond[:, 24:32], pc1, atol=1e-6)
+    assert enc.in_keys == [("obs", "point_cloud"), ("obs", "agent_pos")]
+    assert enc.out_keys == ["condition", "point_features"]
+
+
+def test_observation_encoder_bad_shape_is_clear():
+    enc = _obs_encoder()
+    td = TensorDict({("obs", "point_cloud"): torch.randn(3, 1, 32, 6), ("obs", "agent_pos"): torch.randn(3, 2, 4)},
+                    [3])
+    with pytest.raises(ValueError, match="point_cloud"):
+        enc(td)
+    with pytest.raises(KeyError):
+        ObservationEncoder({"rgb": StateEncoder(3)}, {"agent_pos": (3,)}, 2)
