@@ -1,0 +1,315 @@
+"""Closed-loop evaluation with a TorchRL ``Collector``, and the multi-seed results summary.
+
+``Evaluator(env_factory, cfg)(model, step)`` runs ``cfg.episodes`` episodes over ``cfg.n_envs`` env copies
+(``SerialEnv``, or ``ParallelEnv`` with ``cfg.parallel``; a single env when ``n_envs == 1``) in waves::
+
+    wave w:  env copies seeded from  cfg.seed + w * n_envs  ->  Collector rollout of max_steps frames per copy
+             (reset at the start of the wave)  ->  each copy's episode = its frames up to its first ``done``
+
+Per episode: ``success`` at its last step (``success_rate``), at any step (``success_rate_any``), return and
+length. The seeding depends only on (cfg.seed, n_envs, episodes), never on the policy, so every agent evaluated
+with the same EvalConfig meets the same initial states. One GIF of the first episode is saved per evaluation
+from ``pixels`` (``[H, W, 3]``, or ``[V, H, W, 3]`` tiled side by side) when the env provides them.
+
+``summarize_runs(run_dirs, out_dir, best_k)`` reads each run's ``evals.jsonl`` (written by the trainer) and
+reports, per run and per (agent, task) across seeds, the final success rate and the mean of the best K
+evaluations (DP3's protocol) as mean +- std, in ``results.json`` and ``results.md``.
+"""
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+
+from agents.training.config import EvalConfig
+
+__all__ = ["Evaluator", "evaluate_policy", "summarize_runs", "save_video", "make_shifted_env"]
+
+log = logging.getLogger(__name__)
+
+
+def make_shifted_env(env_factory: Callable[[], EnvBase], azimuth_deg: float) -> EnvBase:
+    """Build an env and orbit its (first) camera by ``azimuth_deg`` from the first reset on.
+
+    Module-level (picklable through ``functools.partial``) so ``ParallelEnv`` workers can run it. The env must
+    have ``set_camera_shift(azimuth_deg=...)`` (``envs.make_env`` envs do, through their ``TransformedEnv``).
+    """
+    env = env_factory()
+    if not hasattr(env, "set_camera_shift"):
+        env.close()
+        raise AttributeError(f"{type(env).__name__} has no set_camera_shift(azimuth_deg=...); "
+                             "camera-shift evaluation needs an env built by envs.make_env")
+    env.set_camera_shift(azimuth_deg=azimuth_deg)
+    return env
+
+
+def save_video(frames: np.ndarray | torch.Tensor, path: str | Path, fps: int = 20) -> Path:
+    """Write uint8 frames ``[T, H, W, 3]`` (or ``[T, V, H, W, 3]``, tiled horizontally) as a looping GIF."""
+    import imageio.v3 as iio
+
+    frames = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
+    if frames.ndim == 5:
+        frames = np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), axis=2)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"expected frames [T, H, W, 3] or [T, V, H, W, 3], got {frames.shape}")
+    if frames.dtype != np.uint8:
+        raise ValueError(f"expected uint8 frames, got {frames.dtype}")
+    path = Path(path).with_suffix(".gif")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
+    return path
+
+
+class Evaluator:
+    """Reusable evaluation: the env copies are built once (lazily) and kept between calls.
+
+    Args:
+        env_factory: zero-argument callable returning a TorchRL env whose steps carry ``success`` ``bool[1]``.
+            Must be picklable for ``cfg.parallel`` (a module-level function or ``functools.partial``).
+        cfg: the ``EvalConfig``.
+        out_dir: where per-evaluation JSON files and GIFs go (nothing is written when None).
+        policy_factory: turns the trained model into a policy the ``Collector`` can run (e.g. the receding-
+            horizon wrapper); identity when None. The policy's ``reset()`` (if any) is called before each wave.
+        device: device of the policy (the envs stay on their own device).
+    """
+
+    def __init__(self, env_factory: Callable[[], EnvBase], cfg: EvalConfig, out_dir: str | Path | None = None,
+                 policy_factory: Callable[[nn.Module], Any] | None = None,
+                 device: str | torch.device | None = None) -> None:
+        self.cfg = cfg
+        self.env_factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
+                            if cfg.camera_shift_deg else env_factory)
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.policy_factory = policy_factory
+        self.device = torch.device(device) if device is not None else None
+        self._env: EnvBase | None = None
+        self._calls = 0
+
+    @property
+    def env(self) -> EnvBase:
+        if self._env is None:
+            n = self.cfg.n_envs
+            if n == 1:
+                self._env = self.env_factory()
+            elif self.cfg.parallel:
+                self._env = ParallelEnv(n, self.env_factory, mp_start_method="spawn")
+            else:
+                self._env = SerialEnv(n, self.env_factory)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None and not self._env.is_closed:
+            self._env.close()
+        self._env = None
+
+    def __enter__(self) -> "Evaluator":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------------------------------------------------
+    def __call__(self, model: nn.Module, step: int | None = None) -> dict[str, Any]:
+        """Evaluate ``model``; returns scalar metrics plus ``video`` (path or None) and ``per_episode``."""
+        from torchrl.collectors import Collector
+
+        cfg, env = self.cfg, self.env
+        policy = self.policy_factory(model) if self.policy_factory is not None else model
+        n, T = cfg.n_envs, cfg.max_steps
+        batched = len(env.batch_size) > 0
+        collector = Collector(env, policy, frames_per_batch=n * T, total_frames=-1, reset_at_each_iter=True,
+                              policy_device=self.device, env_device=env.device, storing_device="cpu",
+                              auto_register_policy_transforms=True)
+        episodes: list[dict[str, Any]] = []
+        video = None
+        try:
+            iterator = iter(collector)
+            for wave in range(cfg.episodes // n):
+                wave_seed = cfg.seed + wave * n
+                collector.set_seed(wave_seed)
+                if hasattr(policy, "reset"):
+                    policy.reset()
+                rollout = next(iterator)
+                if not batched:
+                    rollout = rollout.unsqueeze(0)
+                ends = self._episode_ends(rollout)
+                for j in range(n):
+                    episodes.append(self._episode_record(rollout[j], ends[j], wave, j, wave_seed))
+                if wave == 0 and cfg.save_video and self.out_dir is not None:
+                    video = self._save_first_video(rollout[0], ends[0], step)
+        finally:
+            collector.shutdown(close_env=False)
+            del collector
+        self._calls += 1
+        result = {
+            "success_rate": float(np.mean([e["success"] for e in episodes])),
+            "success_rate_any": float(np.mean([e["success_any"] for e in episodes])),
+            "return_mean": float(np.mean([e["return"] for e in episodes])),
+            "episode_length_mean": float(np.mean([e["length"] for e in episodes])),
+            "episodes": len(episodes),
+            "camera_shift_deg": float(cfg.camera_shift_deg),
+            "video": str(video) if video is not None else None,
+            "per_episode": episodes,
+        }
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            name = f"eval_step_{step:08d}.json" if step is not None else f"eval_{self._calls:04d}.json"
+            (self.out_dir / name).write_text(json.dumps({"step": step, **result}, indent=2) + "\n")
+        return result
+
+    @staticmethod
+    def _episode_ends(rollout: TensorDictBase) -> list[int]:
+        """Index of each copy's first ``done`` frame (the last frame when the wave cut the episode)."""
+        done = rollout.get(("next", "done")).reshape(rollout.shape[0], rollout.shape[1])
+        ends = []
+        for row in done:
+            hits = torch.nonzero(row).flatten()
+            ends.append(int(hits[0]) if len(hits) else row.numel() - 1)
+        return ends
+
+    @staticmethod
+    def _episode_record(traj: TensorDictBase, end: int, wave: int, copy: int, wave_seed: int) -> dict[str, Any]:
+        key = ("next", "success")
+        if key not in traj.keys(include_nested=True):
+            raise KeyError("the env's steps carry no 'success' entry; evaluation needs success bool[1] per step "
+                           f"(keys: {sorted(map(str, traj.keys(include_nested=True)))})")
+        success = traj.get(key)[: end + 1].reshape(-1)
+        reward = traj.get(("next", "reward"))[: end + 1]
+        return {
+            "wave": wave, "copy": copy, "wave_seed": wave_seed,
+            "success": bool(success[-1]), "success_any": bool(success.any()),
+            "return": float(reward.sum()), "length": end + 1,
+        }
+
+    def _save_first_video(self, traj: TensorDictBase, end: int, step: int | None) -> Path | None:
+        if "pixels" not in traj.keys():
+            if self._calls == 0:
+                warnings.warn("eval.save_video is on but the env has no 'pixels' observation; no video saved",
+                              stacklevel=3)
+            return None
+        frames = torch.cat([traj.get("pixels")[: end + 1], traj.get(("next", "pixels"))[end: end + 1]])
+        name = f"video_step_{step:08d}" if step is not None else f"video_{self._calls:04d}"
+        return save_video(frames, self.out_dir / name, fps=self.cfg.video_fps)
+
+
+def evaluate_policy(model: nn.Module, env_factory: Callable[[], EnvBase], cfg: EvalConfig,
+                    out_dir: str | Path | None = None, policy_factory=None, step: int | None = None,
+                    device=None) -> dict[str, Any]:
+    """One-off evaluation (builds and closes the envs); see :class:`Evaluator`."""
+    with Evaluator(env_factory, cfg, out_dir, policy_factory, device) as ev:
+        return ev(model, step=step)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Summaries across evaluations and seeds
+# ---------------------------------------------------------------------------------------------------------------
+
+def _read_evals(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "evals.jsonl"
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} has no evals.jsonl (did the run evaluate?)")
+    by_step: dict[int, dict] = {}
+    for line in path.read_text().splitlines():
+        if line.strip():
+            rec = json.loads(line)
+            by_step[int(rec["step"])] = rec  # a resumed run may repeat a step: keep the latest record
+    return [by_step[s] for s in sorted(by_step)]
+
+
+def _mean_std(values: Sequence[float]) -> tuple[float, float]:
+    arr = np.asarray(values, dtype=float)
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else 0.0
+
+
+def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = None, best_k: int = 5,
+                   metric: str = "success_rate", group_keys: Sequence[str] = ("agent", "task")) -> dict[str, Any]:
+    """Final and best-K-mean ``metric`` per run and per group across seeds; writes results.json / results.md.
+
+    Each run dir needs ``evals.jsonl`` and ``config.json`` (the trainer writes both). A group is the tuple of
+    ``group_keys`` read from the run config (dotted keys allowed, e.g. ``eval.camera_shift_deg``); the seed is
+    ``train.seed``. Std is the sample std over seeds (0 for one seed).
+    """
+    if best_k < 1:
+        raise ValueError(f"best_k must be >= 1, got {best_k}")
+    runs = []
+    for rd in map(Path, run_dirs):
+        cfg_path = rd / "config.json"
+        if not cfg_path.exists():
+            raise FileNotFoundError(f"{rd} has no config.json")
+        cfg = json.loads(cfg_path.read_text())
+        evals = _read_evals(rd)
+        if not evals or metric not in evals[-1]:
+            raise KeyError(f"{rd}/evals.jsonl has no {metric!r}; keys: {sorted(evals[-1]) if evals else []}")
+        values = [float(e[metric]) for e in evals if metric in e]
+        k = min(best_k, len(values))
+        runs.append({
+            "run_dir": str(rd),
+            "group": {g: _dotted(cfg, g) for g in group_keys},
+            "seed": _dotted(cfg, "train.seed"),
+            "final": values[-1],
+            "best_k_mean": float(np.mean(sorted(values)[-k:])),
+            "best_k_used": k,
+            "num_evals": len(values),
+            "final_step": int(evals[-1]["step"]),
+        })
+    groups: dict[tuple, list[dict]] = {}
+    for r in runs:
+        groups.setdefault(tuple(r["group"].values()), []).append(r)
+    summary = []
+    for key, members in groups.items():
+        f_mean, f_std = _mean_std([m["final"] for m in members])
+        b_mean, b_std = _mean_std([m["best_k_mean"] for m in members])
+        summary.append({
+            **dict(zip(group_keys, key)), "seeds": [m["seed"] for m in members],
+            "final_mean": f_mean, "final_std": f_std, "best_k_mean": b_mean, "best_k_std": b_std,
+            "per_seed_final": [m["final"] for m in members],
+            "per_seed_best_k": [m["best_k_mean"] for m in members],
+        })
+    result = {"metric": metric, "best_k": best_k, "groups": summary, "runs": runs}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
+        (out / "results.md").write_text(results_table(result) + "\n")
+    return result
+
+
+def results_table(result: Mapping[str, Any]) -> str:
+    """Markdown table of :func:`summarize_runs` output (values in percent)."""
+    groups = result["groups"]
+    if not groups:
+        return "(no runs)"
+    keys = [k for k in groups[0] if k not in _SUMMARY_FIELDS]
+    k = result["best_k"]
+    header = [*keys, "seeds", f"final {result['metric']} (%)", f"mean of best {k} (%)", "per-seed final (%)"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for g in groups:
+        pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+        lines.append("| " + " | ".join([
+            *(str(g[c]) for c in keys), str(len(g["seeds"])),
+            f"{pct(g['final_mean'])} ± {pct(g['final_std'])}", f"{pct(g['best_k_mean'])} ± {pct(g['best_k_std'])}",
+            ", ".join(pct(v) for v in g["per_seed_final"]),
+        ]) + " |")
+    return "\n".join(lines)
+
+
+_SUMMARY_FIELDS = {"seeds", "final_mean", "final_std", "best_k_mean", "best_k_std", "per_seed_final",
+                   "per_seed_best_k"}
+
+
+def _dotted(cfg: Mapping[str, Any], key: str) -> Any:
+    value: Any = cfg
+    for part in key.split("."):
+        if not isinstance(value, Mapping) or part not in value:
+            return None
+        value = value[part]
+    return value

@@ -1,0 +1,147 @@
+"""Checkpoints: contents, pruning, atomicity, mismatch errors, resume == uninterrupted (also after kill -9)."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
+from agents.training import CheckpointMismatchError, Trainer, load_weights, read_checkpoint_meta
+
+torch.set_num_threads(1)
+TOYS = Path(__file__).with_name("_training_toys.py")
+
+
+def _trainer(run_dir, agent="toy", **overrides):
+    torch.manual_seed(0)
+    model = ToyModel()
+    cfg = small_train_config(**overrides)
+    return Trainer(model, ToyLoss(model), make_batches(cfg.seed, cfg.batch_size), cfg, run_dir, agent=agent)
+
+
+def _assert_same_training_state(a: Trainer, b: Trainer):
+    for (n, p), q in zip(a.model.state_dict().items(), b.model.state_dict().values()):
+        assert torch.equal(p, q), n
+    for p, q in zip(a.ema_model.state_dict().values(), b.ema_model.state_dict().values()):
+        assert torch.equal(p, q)
+    sa, sb = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
+    for k in sa:
+        for name in ("exp_avg", "exp_avg_sq"):
+            assert torch.equal(sa[k][name], sb[k][name])
+    assert a.scheduler.get_last_lr() == b.scheduler.get_last_lr()
+
+
+def test_checkpoint_contents_and_keep_last_k(tmp_path):
+    trainer = _trainer(tmp_path / "r", steps=30, checkpoint_every=5, keep_checkpoints=2)
+    trainer.fit()
+    ckpts = trainer.checkpoints.checkpoints()
+    assert [p.name for p in ckpts] == ["step_00000025", "step_00000030"]
+    last = ckpts[-1]
+    assert {f.name for f in last.iterdir()} == {"weights.safetensors", "ema.safetensors", "state.pt", "meta.json"}
+    meta = read_checkpoint_meta(last)
+    assert meta["agent"] == "toy" and meta["step"] == 30 and len(meta["fingerprint"]) == 16
+    state = torch.load(last / "state.pt", weights_only=True)
+    assert set(state) >= {"optimizer", "scheduler", "rng", "batches", "ema", "step"}
+    assert state["batches"]["index"] == 30
+    weights = load_file(last / "weights.safetensors")
+    assert any(k.startswith("model.") or k.startswith("loss.model.") for k in weights)
+
+
+def test_resume_in_process_equals_uninterrupted(tmp_path):
+    full = _trainer(tmp_path / "full", steps=24, checkpoint_every=8)
+    full.fit()
+    part = _trainer(tmp_path / "part", steps=24, checkpoint_every=8)
+    for _ in range(11):  # 11 steps, last checkpoint at 8: steps 9-11 are lost like in a crash
+        part.train_step(part._next_batch())
+        if part.step % 8 == 0:
+            part.save_checkpoint()
+    resumed = _trainer(tmp_path / "part", steps=24, checkpoint_every=8, resume=True)
+    resumed.fit()
+    assert resumed.step == 24
+    _assert_same_training_state(full, resumed)
+
+
+def test_load_weights_for_inference(tmp_path):
+    trainer = _trainer(tmp_path / "r", steps=10)
+    trainer.fit()
+    ema, raw = ToyModel(), ToyModel()
+    meta = load_weights(tmp_path / "r", ema, which="ema", agent="toy")
+    load_weights(tmp_path / "r", raw, which="model")
+    assert meta["step"] == 10
+    assert all(torch.equal(p, q) for p, q in zip(ema.state_dict().values(), trainer.ema_model.state_dict().values()))
+    assert all(torch.equal(p, q) for p, q in zip(raw.state_dict().values(), trainer.model.state_dict().values()))
+
+
+def test_wrong_agent_checkpoint_is_a_clear_error(tmp_path):
+    _trainer(tmp_path / "r", steps=10).fit()
+    other = _trainer(tmp_path / "r", agent="dp3", steps=10, resume=True)
+    with pytest.raises(CheckpointMismatchError, match="agent 'toy'.*this run is agent 'dp3'"):
+        other.fit()
+
+
+def test_incompatible_config_says_what_differs(tmp_path):
+    _trainer(tmp_path / "r", steps=10, lr=1e-2).fit()
+    other = _trainer(tmp_path / "r", steps=10, lr=3e-2, resume=True, log_every=2)  # log_every is runtime-only
+    with pytest.raises(CheckpointMismatchError, match=r"lr: 0\.01 in checkpoint, 0\.03 now") as e:
+        other.fit()
+    assert "log_every" not in str(e.value)
+
+
+def test_partial_and_temp_checkpoints_are_ignored(tmp_path):
+    trainer = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
+    trainer.fit()
+    ck = tmp_path / "r" / "checkpoints"
+    (ck / ".tmp-step_00000015-123").mkdir()  # a writer killed mid-write
+    (ck / "step_00000020").mkdir()           # a directory without meta.json is not a checkpoint
+    resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
+    assert resumed.checkpoints.latest().name == "step_00000010"
+    assert not (ck / ".tmp-step_00000015-123").exists()  # stale temp dirs are cleaned up
+
+
+def _run_toy(run_dir, *extra, **popen_kw):
+    cmd = [sys.executable, str(TOYS), "--run_dir", str(run_dir), "--train.steps", "40",
+           "--train.checkpoint_every", "5", "--train.progress_bar", "False", *extra]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    return subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, **popen_kw)
+
+
+@pytest.mark.slow
+def test_kill_9_and_resume_is_bitwise_equal_to_uninterrupted(tmp_path):
+    ref = _run_toy(tmp_path / "ref")
+    victim = _run_toy(tmp_path / "victim", "--sleep_s", "0.1")
+    ck = tmp_path / "victim" / "checkpoints"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (ck / "step_00000015" / "meta.json").exists():
+        time.sleep(0.05)
+    assert victim.poll() is None, victim.stderr.read().decode()
+    time.sleep(0.25)  # land between checkpoints (steps 16-19)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait()
+    assert victim.returncode == -signal.SIGKILL
+    steps_on_disk = max(read_checkpoint_meta(p)["step"] for p in ck.glob("step_*"))
+    assert 15 <= steps_on_disk < 40
+    resumed = _run_toy(tmp_path / "victim", "--train.resume", "True")
+    assert resumed.wait(timeout=180) == 0, resumed.stderr.read().decode()
+    assert ref.wait(timeout=180) == 0, ref.stderr.read().decode()
+    for name in ("weights.safetensors", "ema.safetensors"):
+        a = load_file(tmp_path / "ref" / "checkpoints" / "step_00000040" / name)
+        b = load_file(ck / "step_00000040" / name)
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), (name, k)
+
+
+def test_fingerprint_round_trip_via_dataclass_replace(tmp_path):
+    """Resuming with a runtime-only change (more frequent logging, other device string) is allowed."""
+    _trainer(tmp_path / "r", steps=10).fit()
+    again = _trainer(tmp_path / "r", steps=10, resume=True, log_every=1, checkpoint_every=3)
+    assert again.fit()["step"] == 10
+    assert dataclasses.is_dataclass(again.cfg)
