@@ -46,7 +46,7 @@ class PenMpcExpert(Controller):
         noise: float = 0.3,
         elites: int = 4,
         iterations: int = 1,
-        plan_substeps: int = 2,
+        plan_substeps: int = 1,
         smooth: float = 0.05,
         action_filter: float = 1.0,
     ):
