@@ -147,8 +147,12 @@ def test_warp_sources_zbuffer_keeps_nearest_surface():
     far = torch.full((H, W), 3.0)
     rgb = torch.stack([torch.ones(3, H, W), torch.zeros(3, H, W)])  # far source white, near source black
     out, d_out, mask = warp_sources(
-        rgb[None], torch.stack([far, near])[None], k.expand(1, 2, 3, 3), src[None],
-        k.expand(1, 1, 3, 3), torch.eye(4).expand(1, 1, 4, 4),
+        rgb[None],
+        torch.stack([far, near])[None],
+        k.expand(1, 2, 3, 3),
+        src[None],
+        k.expand(1, 1, 3, 3),
+        torch.eye(4).expand(1, 1, 4, 4),
     )
     # both sources project onto the same target pixels; order of sources must not matter
     assert out.shape == (1, 1, 3, H, W) and mask.all()

@@ -18,8 +18,12 @@ def _net(**kw):
 
 def _inputs(b=3, seed=1):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(b, TP, A, generator=g), torch.randint(0, 100, (b,), generator=g),
-            torch.randn(b, K, 32, generator=g), torch.randn(b, L, 24, generator=g))
+    return (
+        torch.randn(b, TP, A, generator=g),
+        torch.randint(0, 100, (b,), generator=g),
+        torch.randn(b, K, 32, generator=g),
+        torch.randn(b, L, 24, generator=g),
+    )
 
 
 def test_shapes_and_balance_term():
@@ -54,7 +58,7 @@ def test_routes_top2_of_4_and_depends_only_on_timestep():
     net = _net()
     emb = net.noise_embedding(torch.arange(0, 1000, 37))
     for block in net.blocks:
-        idx, gates, probs = block.moe.route(emb)
+        idx, gates, _ = block.moe.route(emb)
         assert idx.shape[-1] == 2 and (idx[:, 0] != idx[:, 1]).all()
         assert ((idx >= 0) & (idx < 4)).all()
         torch.testing.assert_close(gates.sum(-1), torch.ones(len(emb)))
@@ -87,4 +91,11 @@ def test_cached_routing_equals_uncached_over_ddim_steps():
 
 def test_paper_defaults():
     cfg = MoETransformerConfig(action_dim=7)
-    assert (cfg.depth, cfg.width, cfg.horizon, cfg.n_obs_steps, cfg.num_experts, cfg.top_k) == (8, 768, 10, 2, 4, 2)
+    assert (cfg.depth, cfg.width, cfg.horizon, cfg.n_obs_steps, cfg.num_experts, cfg.top_k) == (
+        8,
+        768,
+        10,
+        2,
+        4,
+        2,
+    )

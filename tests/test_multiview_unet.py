@@ -73,7 +73,12 @@ def test_unet_rejects_bad_shapes():
 def test_conditioner_flags():
     torch.manual_seed(0)
     b, v, h, w = 1, 2, 16, 16
-    args = (torch.rand(b, v, 3, h, w), torch.rand(b, v, h, w), torch.ones(b, v, h, w), torch.randn(b, v, 6, h, w))
+    args = (
+        torch.rand(b, v, 3, h, w),
+        torch.rand(b, v, h, w),
+        torch.ones(b, v, h, w),
+        torch.randn(b, v, 6, h, w),
+    )
     is_source = torch.tensor([[True, False]])
     full = GeometryConditioner(4, hidden=8)
     assert full(*args, is_source, (8, 8)).abs().max() == 0  # zero-initialised output: starts as identity
@@ -101,7 +106,9 @@ def test_pretraining_steps_reduce_loss():
 
     def fixed_loss():
         with torch.no_grad():
-            return sum(model.loss(batch, torch.Generator().manual_seed(s))["loss_mv_diffusion"] for s in range(3))
+            return sum(
+                model.loss(batch, torch.Generator().manual_seed(s))["loss_mv_diffusion"] for s in range(3)
+            )
 
     before = fixed_loss()
     opt = torch.optim.Adam(model.parameters(), lr=2e-3)
@@ -165,7 +172,9 @@ def test_unet_encoder_single_view_features():
 
 
 def test_tiny_autoencoder_trains_and_vae_path_errors(tmp_path):
-    images = synthetic_multiview_batch(batch_size=4, num_views=2, height=16, width=16, seed=0)["rgb"].flatten(0, 1)
+    images = synthetic_multiview_batch(batch_size=4, num_views=2, height=16, width=16, seed=0)["rgb"].flatten(
+        0, 1
+    )
     ae = TinyAutoencoder(latent_channels=4, hidden=8, downsample=4)
     losses = train_autoencoder(ae, images, steps=40, lr=5e-3, batch_size=8)
     assert sum(losses[-5:]) < 0.7 * sum(losses[:5])
@@ -181,8 +190,13 @@ def test_tiny_autoencoder_trains_and_vae_path_errors(tmp_path):
 def test_diffusers_vae_from_local_dir(tmp_path):
     from diffusers import AutoencoderKL
 
-    vae = AutoencoderKL(block_out_channels=(8, 8), down_block_types=("DownEncoderBlock2D",) * 2,
-                        up_block_types=("UpDecoderBlock2D",) * 2, latent_channels=4, norm_num_groups=4)
+    vae = AutoencoderKL(
+        block_out_channels=(8, 8),
+        down_block_types=("DownEncoderBlock2D",) * 2,
+        up_block_types=("UpDecoderBlock2D",) * 2,
+        latent_channels=4,
+        norm_num_groups=4,
+    )
     vae.save_pretrained(tmp_path / "vae")
     codec = DiffusersVAELatent.from_local_path(tmp_path / "vae")
     assert codec.downsample == 2 and codec.latent_channels == 4

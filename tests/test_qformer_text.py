@@ -14,7 +14,9 @@ FEATS = [torch.randn(2, 64, 4, 4), torch.randn(2, 32, 8, 8)]
 
 def _qformer(use_film=True):
     torch.manual_seed(0)
-    return FiLMQFormer([64, 32], num_queries=8, dim=32, num_layers=2, num_heads=4, text_dim=16, use_film=use_film)
+    return FiLMQFormer(
+        [64, 32], num_queries=8, dim=32, num_layers=2, num_heads=4, text_dim=16, use_film=use_film
+    )
 
 
 def test_qformer_shapes_and_film_effect():
@@ -79,8 +81,14 @@ def _tiny_clip_dir(path, n_extra):
     tok = CLIPTokenizer(vocab=vocab, merges=[])
     tok.save_pretrained(path)
     cfg = CLIPTextConfig(
-        vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-        max_position_embeddings=64, bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"],
+        vocab_size=len(vocab),
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        max_position_embeddings=64,
+        bos_token_id=vocab["<|startoftext|>"],
+        eos_token_id=vocab["<|endoftext|>"],
         pad_token_id=vocab["<|endoftext|>"],
     )
     CLIPTextModel(cfg).save_pretrained(path)

@@ -47,9 +47,9 @@ class MoETransformerConfig:
     dropout: float = 0.0
 
     @classmethod
-    def quick(cls, action_dim: int, **overrides) -> "MoETransformerConfig":
+    def quick(cls, action_dim: int, **overrides) -> MoETransformerConfig:
         """CPU preset: 4 blocks, width 128, 4 heads."""
-        base = dict(width=128, depth=4, num_heads=4, obs_dim=128)
+        base = {"width": 128, "depth": 4, "num_heads": 4, "obs_dim": 128}
         base.update(overrides)
         return cls(action_dim=action_dim, **base)
 
@@ -57,7 +57,9 @@ class MoETransformerConfig:
 def timestep_embedding(timesteps: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
     """Sinusoidal embedding ``[B, dim]`` of (possibly fractional) timesteps ``[B]``."""
     half = dim // 2
-    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / half)
+    freqs = torch.exp(
+        -math.log(max_period) * torch.arange(half, device=timesteps.device, dtype=torch.float32) / half
+    )
     args = timesteps.float()[:, None] * freqs[None]
     emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
     return F.pad(emb, (0, dim % 2))
@@ -177,7 +179,9 @@ class MoETransformerNoiseNet(nn.Module):
         routes = [block.moe.route(emb)[:2] for block in self.blocks]
         idx = torch.stack([r[0] for r in routes])  # [depth, T, k]
         gates = torch.stack([r[1] for r in routes])
-        return RoutingCache({int(tv): (idx[:, i].cpu(), gates[:, i].cpu()) for i, tv in enumerate(t.tolist())})
+        return RoutingCache(
+            {int(tv): (idx[:, i].cpu(), gates[:, i].cpu()) for i, tv in enumerate(t.tolist())}
+        )
 
     @contextlib.contextmanager
     def cached_routing(self, timesteps):
@@ -192,7 +196,9 @@ class MoETransformerNoiseNet(nn.Module):
     def _context(self, obs_tokens: torch.Tensor, lang_tokens: torch.Tensor | None) -> torch.Tensor:
         if obs_tokens.dim() == 4:
             if obs_tokens.shape[1] > self.config.n_obs_steps:
-                raise ValueError(f"got {obs_tokens.shape[1]} observation frames, n_obs_steps={self.config.n_obs_steps}")
+                raise ValueError(
+                    f"got {obs_tokens.shape[1]} observation frames, n_obs_steps={self.config.n_obs_steps}"
+                )
             obs = self.obs_in(obs_tokens) + self.frame_embed[: obs_tokens.shape[1], None]
             obs = obs.flatten(1, 2)
         elif obs_tokens.dim() == 3:
@@ -217,7 +223,9 @@ class MoETransformerNoiseNet(nn.Module):
         cfg = self.config
         b, tp, a = noisy_actions.shape
         if a != cfg.action_dim or tp > cfg.horizon:
-            raise ValueError(f"noisy_actions must be [B, <= {cfg.horizon}, {cfg.action_dim}], got {(b, tp, a)}")
+            raise ValueError(
+                f"noisy_actions must be [B, <= {cfg.horizon}, {cfg.action_dim}], got {(b, tp, a)}"
+            )
         t = torch.as_tensor(timesteps, device=noisy_actions.device)
         t = t.expand(b) if t.dim() == 0 else t.reshape(b)
         temb = self.noise_embedding(t)

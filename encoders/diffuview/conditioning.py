@@ -40,7 +40,9 @@ class GeometryConditioner(nn.Module):
         self.use_plucker, self.use_warp, self.depth_scale = use_plucker, use_warp, depth_scale
         self.in_channels = 5 + (6 if use_plucker else 0)
         self.stem = nn.Sequential(nn.Conv2d(self.in_channels, hidden, 3, 1, 1), nn.SiLU())
-        self.down = nn.ModuleList()  # built lazily per downsampling factor would break state_dicts: fixed max 3
+        self.down = (
+            nn.ModuleList()
+        )  # built lazily per downsampling factor would break state_dicts: fixed max 3
         for _ in range(3):
             self.down.append(nn.Sequential(nn.Conv2d(hidden, hidden, 3, 2, 1), nn.SiLU()))
         self.mid = nn.Sequential(nn.Conv2d(hidden, hidden, 3, 1, 1), nn.SiLU())

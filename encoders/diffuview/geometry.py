@@ -19,7 +19,9 @@ import torch
 from envs.camera_geometry import backproject_depth, camera_rays, invert_pose
 
 
-def scale_intrinsics(intrinsics: torch.Tensor, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> torch.Tensor:
+def scale_intrinsics(
+    intrinsics: torch.Tensor, from_hw: tuple[int, int], to_hw: tuple[int, int]
+) -> torch.Tensor:
     """Intrinsics ``[..., 3, 3]`` for an image resized from ``from_hw`` to ``to_hw`` (``(H, W)``).
 
     With pixel-centre coordinates ``u = j + .5`` a resize maps continuous coordinates ``u' = u * W'/W`` exactly
@@ -29,7 +31,9 @@ def scale_intrinsics(intrinsics: torch.Tensor, from_hw: tuple[int, int], to_hw: 
     if min(h0, w0, h1, w1) <= 0:
         raise ValueError(f"image sizes must be positive, got from_hw={from_hw}, to_hw={to_hw}")
     scale = torch.tensor([w1 / w0, h1 / h0, 1.0], dtype=intrinsics.dtype, device=intrinsics.device)
-    return intrinsics * scale.unsqueeze(-1)  # row 0 (fx, 0, cx) by sx, row 1 (0, fy, cy) by sy, row 2 unchanged
+    return intrinsics * scale.unsqueeze(
+        -1
+    )  # row 0 (fx, 0, cx) by sx, row 1 (0, fy, cy) by sy, row 2 unchanged
 
 
 def relative_poses(extrinsics: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -38,7 +42,9 @@ def relative_poses(extrinsics: torch.Tensor, reference: torch.Tensor) -> torch.T
     Returns camera-to-reference poses ``T_ref^-1 @ T`` (the reference camera itself becomes the identity).
     """
     if extrinsics.shape[-2:] != (4, 4) or reference.shape[-2:] != (4, 4):
-        raise ValueError(f"poses must be [..., 4, 4], got {tuple(extrinsics.shape)} and {tuple(reference.shape)}")
+        raise ValueError(
+            f"poses must be [..., 4, 4], got {tuple(extrinsics.shape)} and {tuple(reference.shape)}"
+        )
     return invert_pose(reference).unsqueeze(-3) @ extrinsics
 
 
@@ -112,7 +118,7 @@ def splat_points(
         ``(image [B, C, H, W], depth [B, H, W], mask [B, H, W] bool)``; holes hold 0. Points that tie for the
         nearest depth of a pixel are averaged.
     """
-    batch, num_points = z.shape
+    batch = z.shape[0]
     height, width = out_hw
     col = torch.floor(uv[..., 0])
     row = torch.floor(uv[..., 1])
@@ -158,8 +164,13 @@ def warp_rgbd(
             f"rgb must be [..., 3, H, W] matching depth [..., H, W]; got {tuple(rgb.shape)}, {tuple(depth.shape)}"
         )
     out = warp_sources(
-        rgb.unsqueeze(-4), depth.unsqueeze(-3), src_intrinsics.unsqueeze(-3), src_extrinsics.unsqueeze(-3),
-        tgt_intrinsics.unsqueeze(-3), tgt_extrinsics.unsqueeze(-3), out_hw,
+        rgb.unsqueeze(-4),
+        depth.unsqueeze(-3),
+        src_intrinsics.unsqueeze(-3),
+        src_extrinsics.unsqueeze(-3),
+        tgt_intrinsics.unsqueeze(-3),
+        tgt_extrinsics.unsqueeze(-3),
+        out_hw,
     )
     return out[0].squeeze(-4), out[1].squeeze(-3), out[2].squeeze(-3)
 
@@ -193,11 +204,13 @@ def warp_sources(
     # [*batch, M, S, ...]: every target sees every source
 
     def exp(x: torch.Tensor, n: int) -> torch.Tensor:  # [*batch, S, *rest(n-1 dims)] -> [*batch, M, S, *rest]
-        return x.unsqueeze(-n - 1).expand(*batch_shape, num_tgt, *x.shape[len(batch_shape):])
+        return x.unsqueeze(-n - 1).expand(*batch_shape, num_tgt, *x.shape[len(batch_shape) :])
 
     tgt_k = tgt_intrinsics.unsqueeze(-3).expand(*batch_shape, num_tgt, num_src, 3, 3)
     tgt_t = tgt_extrinsics.unsqueeze(-3).expand(*batch_shape, num_tgt, num_src, 4, 4)
-    uv, z = project_depth_to_camera(exp(depth, 3), exp(src_intrinsics, 3), exp(src_extrinsics, 3), tgt_k, tgt_t)
+    uv, z = project_depth_to_camera(
+        exp(depth, 3), exp(src_intrinsics, 3), exp(src_extrinsics, 3), tgt_k, tgt_t
+    )
     b = batch_shape.numel() * num_tgt
     colors = exp(rgb.movedim(-3, -1), 4).reshape(b, -1, 3).to(z.dtype)
     valid = exp(depth > 0, 3).reshape(b, -1)

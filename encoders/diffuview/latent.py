@@ -46,7 +46,9 @@ class PixelLatent(LatentCodec):
 
     def encode(self, rgb: torch.Tensor) -> torch.Tensor:
         if rgb.shape[-2:] != (self.resolution, self.resolution):
-            rgb = F.interpolate(rgb, size=(self.resolution,) * 2, mode="bilinear", antialias=True, align_corners=False)
+            rgb = F.interpolate(
+                rgb, size=(self.resolution,) * 2, mode="bilinear", antialias=True, align_corners=False
+            )
         return rgb * 2.0 - 1.0
 
     def decode(self, latent: torch.Tensor) -> torch.Tensor:
@@ -85,7 +87,9 @@ class TinyAutoencoder(LatentCodec):
 
     def latent_hw(self, height: int, width: int) -> tuple[int, int]:
         if height % self.downsample or width % self.downsample:
-            raise ValueError(f"image size {(height, width)} must be divisible by downsample={self.downsample}")
+            raise ValueError(
+                f"image size {(height, width)} must be divisible by downsample={self.downsample}"
+            )
         return height // self.downsample, width // self.downsample
 
     def encode(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -97,7 +101,11 @@ class TinyAutoencoder(LatentCodec):
 
 
 def train_autoencoder(
-    model: TinyAutoencoder, images: torch.Tensor, steps: int = 200, lr: float = 2e-3, batch_size: int = 32,
+    model: TinyAutoencoder,
+    images: torch.Tensor,
+    steps: int = 200,
+    lr: float = 2e-3,
+    batch_size: int = 32,
     seed: int = 0,
 ) -> list[float]:
     """Fit ``model`` to ``images`` ``[N, 3, H, W]`` in ``[0, 1]`` (MSE); returns the per-step losses.
@@ -140,7 +148,7 @@ class DiffusersVAELatent(LatentCodec):
         self.scaling_factor = float(getattr(vae.config, "scaling_factor", 1.0) or 1.0)
 
     @classmethod
-    def from_local_path(cls, path: str | Path, subfolder: str | None = None) -> "DiffusersVAELatent":
+    def from_local_path(cls, path: str | Path, subfolder: str | None = None) -> DiffusersVAELatent:
         """Load ``AutoencoderKL`` from a local directory (with ``config.json`` + weights); never downloads."""
         root = Path(path)
         folder = root / subfolder if subfolder else root

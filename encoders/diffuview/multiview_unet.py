@@ -40,7 +40,7 @@ class MultiViewUNetConfig:
     use_3d_attention: bool = True
 
     @classmethod
-    def quick(cls, in_channels: int = 3, **overrides) -> "MultiViewUNetConfig":
+    def quick(cls, in_channels: int = 3, **overrides) -> MultiViewUNetConfig:
         return cls(in_channels=in_channels, **overrides)
 
 
@@ -63,7 +63,9 @@ class MultiViewAttention(nn.Module):
         tokens = self.norm(x.flatten(0, 1)).flatten(2).transpose(1, 2)  # [B*V, h*w, C]
         if self.mode == "3d":
             tokens = tokens.reshape(b, v * h * w, c)
-        q, k, val = self.qkv(tokens).unflatten(-1, (3, self.num_heads, c // self.num_heads)).permute(2, 0, 3, 1, 4)
+        q, k, val = (
+            self.qkv(tokens).unflatten(-1, (3, self.num_heads, c // self.num_heads)).permute(2, 0, 3, 1, 4)
+        )
         out = F.scaled_dot_product_attention(q, k, val).transpose(1, 2).flatten(2)
         out = self.proj(out).reshape(b * v, h * w, c).transpose(1, 2).reshape(b, v, c, h, w)
         return x + out

@@ -48,7 +48,7 @@ def psnr(pred: torch.Tensor, target: torch.Tensor, max_val: float = 1.0) -> torc
 
 def _get_images(views: Mapping) -> torch.Tensor:
     for key in ("rgb", "pixels"):
-        if key in views.keys():
+        if key in views.keys():  # noqa: SIM118 (TensorDict has no __contains__)
             return images_to_float(views[key])
     raise KeyError(f"views need an 'rgb' (or 'pixels') entry; got keys {list(views.keys())}")
 
@@ -94,7 +94,9 @@ class MultiViewDiffusion(nn.Module):
         self.image_size = tuple(image_size) if image_size is not None else None
         self.min_sources, self.max_sources = min_sources, max_sources
         self.noise_scheduler = DDPMScheduler(
-            num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule, prediction_type=prediction_type,
+            num_train_timesteps=num_train_timesteps,
+            beta_schedule=beta_schedule,
+            prediction_type=prediction_type,
             clip_sample=False,
         )
 
@@ -107,10 +109,14 @@ class MultiViewDiffusion(nn.Module):
         if self.image_size is not None and tuple(rgb.shape[-2:]) != self.image_size:
             lead = rgb.shape[:-3]
             k = scale_intrinsics(k, tuple(rgb.shape[-2:]), self.image_size)
-            rgb = F.interpolate(rgb.flatten(0, -4), size=self.image_size, mode="bilinear", antialias=True,
-                                align_corners=False).unflatten(0, lead)
-            depth = F.interpolate(depth.flatten(0, -3).unsqueeze(1), size=self.image_size,
-                                  mode="nearest").squeeze(1).unflatten(0, lead)
+            rgb = F.interpolate(
+                rgb.flatten(0, -4), size=self.image_size, mode="bilinear", antialias=True, align_corners=False
+            ).unflatten(0, lead)
+            depth = (
+                F.interpolate(depth.flatten(0, -3).unsqueeze(1), size=self.image_size, mode="nearest")
+                .squeeze(1)
+                .unflatten(0, lead)
+            )
         return {"rgb": rgb, "depth": depth, "intrinsics": k, "extrinsics": views["extrinsics"].float()}
 
     def resize_images(self, rgb: torch.Tensor) -> torch.Tensor:
@@ -118,8 +124,9 @@ class MultiViewDiffusion(nn.Module):
         rgb = images_to_float(rgb)
         if self.image_size is None or tuple(rgb.shape[-2:]) == self.image_size:
             return rgb
-        return F.interpolate(rgb.flatten(0, 1), size=self.image_size, mode="bilinear", antialias=True,
-                             align_corners=False).unflatten(0, rgb.shape[:2])
+        return F.interpolate(
+            rgb.flatten(0, 1), size=self.image_size, mode="bilinear", antialias=True, align_corners=False
+        ).unflatten(0, rgb.shape[:2])
 
     def encode_latents(self, rgb: torch.Tensor) -> torch.Tensor:
         """``[B, V, 3, H, W]`` -> ``[B, V, C, h, w]``."""
@@ -162,7 +169,9 @@ class MultiViewDiffusion(nn.Module):
         z0 = self.encode_latents(views["rgb"])
         latent_hw = tuple(z0.shape[-2:])
         cond = self.condition(src, views["intrinsics"][:, n:], views["extrinsics"][:, n:], latent_hw)
-        t = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (b,), generator=generator).to(dev)
+        t = torch.randint(0, self.noise_scheduler.config.num_train_timesteps, (b,), generator=generator).to(
+            dev
+        )
         noise = torch.randn(z0[:, n:].shape, generator=generator).to(dev)
         tgt0 = z0[:, n:]
         noisy = self.noise_scheduler.add_noise(tgt0.flatten(1), noise.flatten(1), t).view_as(tgt0)
@@ -225,6 +234,8 @@ class MultiViewDiffusion(nn.Module):
         colour (per sample). The reference a generative model must beat on held-out views."""
         src = self.prepare_views(sources)
         tgt_k, tgt_t = self._target_cameras(sources, target_cameras)
-        rgb, _, mask = warp_sources(src["rgb"], src["depth"], src["intrinsics"], src["extrinsics"], tgt_k, tgt_t)
+        rgb, _, mask = warp_sources(
+            src["rgb"], src["depth"], src["intrinsics"], src["extrinsics"], tgt_k, tgt_t
+        )
         mean = src["rgb"].mean(dim=(1, 3, 4))[:, None, :, None, None]
         return torch.where(mask.unsqueeze(2), rgb, mean.expand_as(rgb))

@@ -23,10 +23,16 @@ def sincos_2d(height: int, width: int, dim: int, device=None) -> torch.Tensor:
     ys = (torch.arange(height, device=device, dtype=torch.float32) + 0.5) / height
     xs = (torch.arange(width, device=device, dtype=torch.float32) + 0.5) / width
     yy, xx = torch.meshgrid(ys, xs, indexing="ij")
-    freqs = torch.exp(torch.arange(dim // 4, device=device, dtype=torch.float32) * (-math.log(100.0) / (dim // 4)))
+    freqs = torch.exp(
+        torch.arange(dim // 4, device=device, dtype=torch.float32) * (-math.log(100.0) / (dim // 4))
+    )
     freqs = freqs * 2 * math.pi * 8  # from 8 cycles per image width down to ~0.08
-    out = [torch.sin(xx[..., None] * freqs), torch.cos(xx[..., None] * freqs),
-           torch.sin(yy[..., None] * freqs), torch.cos(yy[..., None] * freqs)]
+    out = [
+        torch.sin(xx[..., None] * freqs),
+        torch.cos(xx[..., None] * freqs),
+        torch.sin(yy[..., None] * freqs),
+        torch.cos(yy[..., None] * freqs),
+    ]
     return torch.cat(out, dim=-1).flatten(0, 1)
 
 
@@ -78,7 +84,9 @@ class FiLMQFormer(nn.Module):
         self.proj = nn.ModuleList(nn.Conv2d(c, dim, 1) for c in feature_channels)
         self.scale_embed = nn.Parameter(torch.randn(len(feature_channels), dim) * 0.02)
         self.queries = nn.Parameter(torch.randn(num_queries, dim) * 0.02)
-        self.layers = nn.ModuleList(_QFormerLayer(dim, num_heads, text_dim, use_film) for _ in range(num_layers))
+        self.layers = nn.ModuleList(
+            _QFormerLayer(dim, num_heads, text_dim, use_film) for _ in range(num_layers)
+        )
         self.norm_out = nn.LayerNorm(dim)
 
     def memory(self, features: list[torch.Tensor]) -> torch.Tensor:

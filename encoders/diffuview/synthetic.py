@@ -46,7 +46,9 @@ def synthetic_multiview_batch(
     s_plane = -origin[..., 2] / rays[..., 2].clamp(max=-1e-6)
     s_plane = torch.where(rays[..., 2] < -1e-6, s_plane, torch.full_like(s_plane, float("inf")))
     # sphere resting on the plane
-    centre = torch.cat([0.4 * (torch.rand(batch_size, 2, generator=gen) - 0.5), torch.full((batch_size, 1), 0.3)], 1)
+    centre = torch.cat(
+        [0.4 * (torch.rand(batch_size, 2, generator=gen) - 0.5), torch.full((batch_size, 1), 0.3)], 1
+    )
     radius = 0.3
     oc = origin - centre[:, None, None, None, :]
     a = (rays * rays).sum(-1)

@@ -73,8 +73,12 @@ class DiffuViewUNetEncoder(nn.Module):
 
     def _features(self, rgb, depth, intrinsics, extrinsics) -> list[torch.Tensor]:
         model = self.model
-        views = {"rgb": rgb.unsqueeze(1), "depth": depth.unsqueeze(1), "intrinsics": intrinsics.unsqueeze(1),
-                 "extrinsics": extrinsics.unsqueeze(1)}
+        views = {
+            "rgb": rgb.unsqueeze(1),
+            "depth": depth.unsqueeze(1),
+            "intrinsics": intrinsics.unsqueeze(1),
+            "extrinsics": extrinsics.unsqueeze(1),
+        }
         src = model.prepare_views(views)
         b = src["rgb"].shape[0]
         z = model.encode_latents(src["rgb"])  # [B, 1, C, h, w]
