@@ -14,7 +14,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from envs.cameras import CameraSpec  # noqa: E402
-from envs.make_env import get_sim, make_env  # noqa: E402
+from envs.factory import get_sim, make_env  # noqa: E402
 from envs.tasks import TaskSpec, get_task, list_tasks  # noqa: E402
 
 __all__ = ["CameraSpec", "TaskSpec", "get_sim", "get_task", "list_tasks", "make_env"]
