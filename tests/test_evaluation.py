@@ -1,0 +1,130 @@
+"""Evaluation on a real MetaWorld env (Collector over env copies), videos, fixed episode seeds, summaries."""
+from __future__ import annotations
+
+import functools
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from agents.evaluation import Evaluator, evaluate_policy, summarize_runs
+from agents.training import EvalConfig
+from envs import get_sim, make_env
+
+torch.set_num_threads(1)
+TASK = "metaworld/reach-v3"
+
+
+def _factory(pixels=True):
+    obs = ("agent_pos", "pixels") if pixels else ("agent_pos",)
+    return functools.partial(make_env, TASK, observations=obs, image_size=(32, 32))
+
+
+def _policy(scale: float):
+    lin = torch.nn.Linear(4, 4)
+    torch.nn.init.constant_(lin.weight, scale)
+    torch.nn.init.zeros_(lin.bias)
+    return TensorDictModule(lin, in_keys=["agent_pos"], out_keys=["action"])
+
+
+
+def test_evaluator_success_rates_video_and_json(tmp_path):
+    cfg = EvalConfig(episodes=4, n_envs=2, max_steps=12)
+    with Evaluator(_factory(), cfg, out_dir=tmp_path) as ev:
+        res = ev(_policy(0.0), step=7)
+    assert 0.0 <= res["success_rate"] <= 1.0 and 0.0 <= res["success_rate_any"] <= 1.0
+    assert res["success_rate"] <= res["success_rate_any"]
+    assert res["episodes"] == 4 and len(res["per_episode"]) == 4
+    assert all(e["length"] == 12 for e in res["per_episode"])
+    assert res["video"].endswith("video_step_00000007.gif") and os.path.getsize(res["video"]) > 0
+    import imageio.v3 as iio
+
+    frames = iio.imread(res["video"], index=None)
+    assert frames.shape[0] == 13 and frames.shape[1:3] == (32, 32)  # 12 steps + the initial frame
+    saved = json.loads((tmp_path / "eval_step_00000007.json").read_text())
+    assert saved["step"] == 7 and saved["success_rate"] == res["success_rate"]
+
+
+def test_episodes_are_the_same_for_different_policies(tmp_path):
+    """Episode seeds depend only on the eval seeds, not on what the policy did in earlier waves."""
+    cfg = EvalConfig(episodes=2, n_envs=1, max_steps=5, save_video=False)
+    starts = []
+    for scale in (0.0, 0.7):
+        with Evaluator(_factory(pixels=False), cfg) as ev:
+            firsts = []
+            orig = ev._episode_record
+
+            def record(traj, end, wave, copy, seed, _orig=orig, _firsts=firsts):
+                _firsts.append(get_sim(ev.env).episode_seed)  # what the simulator was reset with
+                return _orig(traj, end, wave, copy, seed)
+
+            ev._episode_record = record
+            ev(_policy(scale))
+        starts.append(firsts)
+    assert starts[0] == starts[1]
+    assert starts[0][0] != starts[0][1]  # the two episodes differ from each other
+
+
+def test_camera_shift_changes_the_video(tmp_path):
+    base = evaluate_policy(_policy(0.0), _factory(), EvalConfig(episodes=1, max_steps=2), out_dir=tmp_path / "a")
+    shifted = evaluate_policy(_policy(0.0), _factory(), EvalConfig(episodes=1, max_steps=2, camera_shift_deg=30.0),
+                              out_dir=tmp_path / "b")
+    import imageio.v3 as iio
+
+    a, b = iio.imread(base["video"], index=None), iio.imread(shifted["video"], index=None)
+    assert shifted["camera_shift_deg"] == 30.0 and a.shape == b.shape and (a != b).any()
+
+
+def test_missing_success_key_is_a_clear_error():
+    from torchrl.envs import TransformedEnv
+    from torchrl.envs.transforms import ExcludeTransform
+
+    factory = lambda: TransformedEnv(_factory(pixels=False)(), ExcludeTransform("success"))  # noqa: E731
+    with pytest.raises(KeyError, match="success"):
+        evaluate_policy(_policy(0.0), factory, EvalConfig(episodes=1, max_steps=2, save_video=False))
+
+
+def _fake_run(root, name, agent, seed, rates):
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"agent": agent, "task": TASK, "train": {"seed": seed}}))
+    lines = [json.dumps({"step": 10 * (i + 1), "success_rate": r}) for i, r in enumerate(rates)]
+    lines.append(json.dumps({"step": 10 * len(rates), "success_rate": rates[-1]}))  # a resumed duplicate
+    (d / "evals.jsonl").write_text("\n".join(lines) + "\n")
+    return d
+
+
+def test_summarize_runs_final_and_best_k_across_seeds(tmp_path):
+    runs = [_fake_run(tmp_path, "a0", "dp3", 0, [0.2, 0.9, 0.6]),
+            _fake_run(tmp_path, "a1", "dp3", 1, [0.4, 0.5, 0.8]),
+            _fake_run(tmp_path, "b0", "dp", 0, [0.1, 0.3, 0.2])]
+    res = summarize_runs(runs, out_dir=tmp_path / "out", best_k=2)
+    groups = {g["agent"]: g for g in res["groups"]}
+    assert groups["dp3"]["final_mean"] == pytest.approx(0.7)
+    assert groups["dp3"]["final_std"] == pytest.approx(0.1414213, rel=1e-5)
+    assert groups["dp3"]["best_k_mean"] == pytest.approx((0.75 + 0.65) / 2)
+    assert groups["dp"]["seeds"] == [0] and groups["dp"]["final_std"] == 0.0
+    assert res["runs"][0]["num_evals"] == 3
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "| dp3 |" in table and "70.0 ± 14.1" in table and "mean of best 2" in table
+    assert json.loads((tmp_path / "out" / "results.json").read_text())["best_k"] == 2
+
+
+def test_trainer_and_evaluator_together(tmp_path):
+    from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
+    from agents.training import Trainer
+
+    model = ToyModel()
+    cfg = small_train_config(steps=4, warmup_steps=0, eval_every=2)
+    ev = Evaluator(_factory(pixels=False), EvalConfig(episodes=1, max_steps=3, save_video=False),
+                   policy_factory=lambda m: _policy(0.0))
+    trainer = Trainer(model, ToyLoss(model), make_batches(0), cfg, tmp_path / "r", evaluate=ev, agent="toy")
+    trainer.fit()
+    ev.close()
+    (tmp_path / "r" / "config.json").write_text(json.dumps({"agent": "toy", "task": TASK, "train": {"seed": 0}}))
+    res = summarize_runs([tmp_path / "r"], best_k=5)
+    assert res["runs"][0]["num_evals"] == 2 and 0.0 <= res["groups"][0]["final_mean"] <= 1.0
