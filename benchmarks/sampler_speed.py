@@ -51,7 +51,9 @@ def time_it(fn, batches: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--batch", type=int, default=256)
@@ -79,24 +81,37 @@ def main() -> None:
             results[name] = time_it(rb.sample, args.batches)
 
         sampler = WindowSampler(
-            table, n_obs_steps=args.n_obs_steps, horizon=args.horizon, keys=("agent_pos", "point_cloud"),
-            batch_size=args.batch, seed=0,
+            table,
+            n_obs_steps=args.n_obs_steps,
+            horizon=args.horizon,
+            keys=("agent_pos", "point_cloud"),
+            batch_size=args.batch,
+            seed=0,
         )
         results["WindowSampler, in memory"] = time_it(sampler.sample, args.batches)
         mm = table.memmap(f"{tmp}/table")
         lazy = WindowSampler(
-            mm, n_obs_steps=args.n_obs_steps, horizon=args.horizon, keys=("agent_pos", "point_cloud"),
-            batch_size=args.batch, seed=0, in_memory=False,
+            mm,
+            n_obs_steps=args.n_obs_steps,
+            horizon=args.horizon,
+            keys=("agent_pos", "point_cloud"),
+            batch_size=args.batch,
+            seed=0,
+            in_memory=False,
         )
         results["WindowSampler, memory-mapped"] = time_it(lazy.sample, args.batches)
 
-    print(f"{args.episodes} episodes x {args.steps} steps, batch {args.batch} x {args.horizon}, "
-          f"To={args.n_obs_steps}, 512x6 cloud, 24-d state, 26-d action, {args.threads} thread(s); median of "
-          f"{args.batches} batches")
+    print(
+        f"{args.episodes} episodes x {args.steps} steps, batch {args.batch} x {args.horizon}, "
+        f"To={args.n_obs_steps}, 512x6 cloud, 24-d state, 26-d action, {args.threads} thread(s); median of "
+        f"{args.batches} batches"
+    )
     reference = results["SliceSampler, LazyTensorStorage"]
     for name, seconds in results.items():
-        print(f"  {name:34s} {seconds * 1e3:8.1f} ms/batch   speed-up vs SliceSampler (in memory): "
-              f"{reference / seconds:6.1f}x")
+        print(
+            f"  {name:34s} {seconds * 1e3:8.1f} ms/batch   speed-up vs SliceSampler (in memory): "
+            f"{reference / seconds:6.1f}x"
+        )
     ours = results["WindowSampler, in memory"]
     print(f"WindowSampler / SliceSampler speed ratio: {reference / ours:.1f}x (goal >= 5x)")
 

@@ -33,9 +33,10 @@ import os
 import shutil
 import sys
 import uuid
+from collections.abc import Sequence
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -44,7 +45,14 @@ from tensordict.nn import TensorDictModuleBase
 
 from envs.experts.base import get_sim
 
-__all__ = ["DemoDataset", "collect_demos", "replay_episode", "demo_cache_dir", "demo_cache_key", "longest_success_run"]
+__all__ = [
+    "DemoDataset",
+    "collect_demos",
+    "demo_cache_dir",
+    "demo_cache_key",
+    "longest_success_run",
+    "replay_episode",
+]
 
 FORMAT_VERSION = 1
 STORAGE_DIR = "storage"
@@ -155,7 +163,7 @@ class DemoDataset:
 
     # ------------------------------------------------------------------ loading
     @classmethod
-    def load(cls, path: str | os.PathLike, verify: bool = True) -> "DemoDataset":
+    def load(cls, path: str | os.PathLike, verify: bool = True) -> DemoDataset:
         """Open a demo folder. Missing/corrupt files raise ``FileNotFoundError``/``ValueError`` naming the file."""
         path = Path(path).expanduser()
         meta_file = path / METADATA_FILE
@@ -166,7 +174,9 @@ class DemoDataset:
             num_rows = int(metadata["num_rows"])
             columns = metadata["columns"]
         except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(f"demo metadata {meta_file} is unreadable ({err}); {_rebuild_hint(path)}") from err
+            raise ValueError(
+                f"demo metadata {meta_file} is unreadable ({err}); {_rebuild_hint(path)}"
+            ) from err
         if metadata.get("format_version") != FORMAT_VERSION:
             raise ValueError(
                 f"{meta_file} has format_version {metadata.get('format_version')}, this rl4d reads {FORMAT_VERSION};"
@@ -185,8 +195,10 @@ class DemoDataset:
                 )
         try:
             data = TensorDict.load_memmap(storage)[:num_rows]
-        except Exception as err:  # noqa: BLE001 - tensordict raises many types for damaged folders
-            raise ValueError(f"demo storage {storage} cannot be opened ({err}); {_rebuild_hint(path)}") from err
+        except Exception as err:
+            raise ValueError(
+                f"demo storage {storage} cannot be opened ({err}); {_rebuild_hint(path)}"
+            ) from err
         if verify and _checksum(data) != metadata.get("checksum"):
             raise ValueError(
                 f"demo storage {storage} does not match the checksum in {meta_file} (garbled data); "
@@ -235,7 +247,9 @@ class DemoDataset:
         from torchrl.data import ReplayBuffer, TensorStorage
 
         kwargs = {"sampler": sampler} if sampler is not None else {}
-        return ReplayBuffer(storage=TensorStorage(self.data, max_size=len(self)), batch_size=batch_size, **kwargs)
+        return ReplayBuffer(
+            storage=TensorStorage(self.data, max_size=len(self)), batch_size=batch_size, **kwargs
+        )
 
     def replay(self, index: int, env_kwargs: dict | None = None) -> TensorDict:
         """Re-run episode ``index`` (its actions from its seed) in an env built with ``env_kwargs``
@@ -371,7 +385,9 @@ def collect_demos(
     return DemoDataset.load(target)
 
 
-def _collect_into(tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int, progress: bool) -> dict:
+def _collect_into(
+    tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int, progress: bool
+) -> dict:
     from torchrl.collectors import Collector
     from torchrl.data import LazyMemmapStorage, ReplayBuffer
     from tqdm.auto import tqdm

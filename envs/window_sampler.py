@@ -30,7 +30,8 @@ batch on the project CPU.
 from __future__ import annotations
 
 import math
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,11 +46,13 @@ def _as_table(dataset: Any) -> TensorDictBase:
     """The flat transition TensorDict of a ``DemoDataset`` (its ``.data``) or a TensorDict itself."""
     data = getattr(dataset, "data", dataset)
     if not isinstance(data, TensorDictBase):
-        raise ValueError(f"dataset must be a DemoDataset or a flat TensorDict, got {type(dataset).__name__}")
+        raise TypeError(f"dataset must be a DemoDataset or a flat TensorDict, got {type(dataset).__name__}")
     if data.batch_dims != 1:
-        raise ValueError(f"demonstration TensorDict must be flat (batch_size [N]), got {tuple(data.batch_size)}")
+        raise ValueError(
+            f"demonstration TensorDict must be flat (batch_size [N]), got {tuple(data.batch_size)}"
+        )
     for key in ("episode", "step"):
-        if key not in data.keys():
+        if key not in data.keys():  # noqa: SIM118 - explicit key views on TensorDicts
             raise KeyError(f"demonstration TensorDict lacks {key!r}; it has {sorted(map(str, data.keys()))}")
     return data
 
@@ -66,7 +69,7 @@ def episode_table(dataset: Any) -> dict[str, torch.Tensor]:
     n = episode.numel()
     if n == 0:
         raise ValueError("demonstration table is empty")
-    if "is_terminal_obs" in data.keys():
+    if "is_terminal_obs" in data.keys():  # noqa: SIM118
         terminal = data.get("is_terminal_obs").reshape(-1).to("cpu", torch.bool)
     else:
         terminal = torch.zeros(n, dtype=torch.bool)
@@ -80,7 +83,9 @@ def episode_table(dataset: Any) -> dict[str, torch.Tensor]:
     expected_step = torch.arange(n) - torch.repeat_interleave(first_row, counts)
     if not torch.equal(step, expected_step):
         bad = int(torch.nonzero(step != expected_step)[0])
-        raise ValueError(f"row {bad}: step {int(step[bad])} but expected {int(expected_step[bad])} (steps must be 0..)")
+        raise ValueError(
+            f"row {bad}: step {int(step[bad])} but expected {int(expected_step[bad])} (steps must be 0..)"
+        )
     last_row = first_row + counts - 1
     has_terminal = terminal[last_row]
     terminal_count = torch.zeros(len(ids), dtype=torch.int64).index_add_(
@@ -160,7 +165,9 @@ class WindowSampler:
         if n_obs_steps < 1 or horizon < 1:
             raise ValueError(f"n_obs_steps and horizon must be >= 1, got {n_obs_steps}, {horizon}")
         if horizon < n_obs_steps:
-            raise ValueError(f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps}): actions start at o_s")
+            raise ValueError(
+                f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps}): actions start at o_s"
+            )
         if n_action_steps is None:
             n_action_steps = horizon - n_obs_steps + 1
         if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
@@ -182,7 +189,9 @@ class WindowSampler:
         present = set(table.keys(include_nested=True, leaves_only=True))
         for key in {*map(_key_tuple, self.obs_keys + self.next_keys), _key_tuple(action_key)}:
             if key not in {_key_tuple(k) for k in present}:
-                raise KeyError(f"key {key} is not in the demonstrations; available: {sorted(map(str, present))}")
+                raise KeyError(
+                    f"key {key} is not in the demonstrations; available: {sorted(map(str, present))}"
+                )
 
         self.n_obs_steps, self.horizon, self.n_action_steps = n_obs_steps, horizon, n_action_steps
         self.batch_size, self.drop_last = batch_size, drop_last
@@ -219,11 +228,11 @@ class WindowSampler:
         hi = torch.minimum(L - Tp + Ta - 1, L - To)
         counts = torch.clamp(hi - lo + 1, min=0)
         if int(counts.sum()) == 0:
-            raise ValueError(
-                "no valid window: no episode has an action (only terminal-observation rows)"
-            )
+            raise ValueError("no valid window: no episode has an action (only terminal-observation rows)")
         ep = torch.repeat_interleave(torch.arange(len(L)), counts)
-        offset = torch.arange(int(counts.sum())) - torch.repeat_interleave(torch.cumsum(counts, 0) - counts, counts)
+        offset = torch.arange(int(counts.sum())) - torch.repeat_interleave(
+            torch.cumsum(counts, 0) - counts, counts
+        )
         #: per window: start step s, episode's first row, number of actions L, whether o_L is stored
         self._start = lo + offset
         self._first = first[ep]
@@ -252,7 +261,8 @@ class WindowSampler:
         last_obs = L[:, 0] - 1 + self._has_terminal[windows].to(torch.int64)
         next_step = torch.minimum(t + 1, last_obs)
         return {
-            "obs": first + obs_steps.clamp(min=0),  # t <= L-1 by construction, so only the start needs clamping
+            "obs": first
+            + obs_steps.clamp(min=0),  # t <= L-1 by construction, so only the start needs clamping
             "action": first + act_steps.clamp(0, None).minimum(L - 1),
             "action_is_pad": (act_steps < 0) | (act_steps > L - 1),
             "next": first[:, 0] + next_step,

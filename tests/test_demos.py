@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-import envs.demos as demos
+from envs import demos
 from envs.demos import DemoDataset, collect_demos, replay_episode
 from envs.window_sampler import WindowSampler
 
@@ -20,8 +20,12 @@ warnings.filterwarnings("ignore", category=UserWarning)
 TASK = "metaworld/button-press-v3"  # first success ~step 60, then held
 STEPS = 75
 STATE_KWARGS = {"observations": ("agent_pos",), "max_episode_steps": STEPS}
-RENDER_KWARGS = {"observations": ("agent_pos", "pixels", "point_cloud"), "image_size": (32, 32), "num_points": 64,
-                 "max_episode_steps": STEPS}
+RENDER_KWARGS = {
+    "observations": ("agent_pos", "pixels", "point_cloud"),
+    "image_size": (32, 32),
+    "num_points": 64,
+    "max_episode_steps": STEPS,
+}
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -93,8 +97,15 @@ def test_round_trip_in_a_fresh_process(state_demos):
         "print(len(ds), ds.num_episodes, float(ds.data['action'].sum()), ds.episode_seeds[1])"
     )
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    out = subprocess.run([sys.executable, "-c", code, str(state_demos.path)], capture_output=True, text=True,
-                         env=env, cwd=REPO, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(state_demos.path)],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=REPO,
+        timeout=120,
+        check=False,
+    )
     assert out.returncode == 0, out.stderr
     n, eps, total, seed = out.stdout.split()[-4:]
     assert int(n) == len(state_demos) and int(eps) == 2 and int(seed) == state_demos.episode_seeds[1]
@@ -134,7 +145,11 @@ def test_corrupt_caches_give_clear_errors(state_demos, tmp_path):
 
 
 def test_corrupt_cache_is_never_overwritten_silently_and_rebuild_fixes_it(tmp_path):
-    kwargs = dict(env_kwargs={**STATE_KWARGS, "max_episode_steps": 65}, cache_dir=tmp_path, progress=False)
+    kwargs = {
+        "env_kwargs": {**STATE_KWARGS, "max_episode_steps": 65},
+        "cache_dir": tmp_path,
+        "progress": False,
+    }
     ds = collect_demos(TASK, 1, seed=3, **kwargs)
     meta = json.loads((ds.path / "metadata.json").read_text())
     (ds.path / "storage" / "step.memmap").write_bytes(b"")
@@ -147,8 +162,15 @@ def test_corrupt_cache_is_never_overwritten_silently_and_rebuild_fixes_it(tmp_pa
 
 def test_not_enough_successes_raises_with_counts(tmp_path):
     with pytest.raises(RuntimeError, match="only 0 of 2 expert episodes succeeded"):
-        collect_demos(TASK, 1, seed=0, env_kwargs={**STATE_KWARGS, "max_episode_steps": 30}, cache_dir=tmp_path,
-                      max_attempts=2, progress=False)
+        collect_demos(
+            TASK,
+            1,
+            seed=0,
+            env_kwargs={**STATE_KWARGS, "max_episode_steps": 30},
+            cache_dir=tmp_path,
+            max_attempts=2,
+            progress=False,
+        )
     assert not [p for p in (tmp_path / TASK.replace("/", "__")).iterdir()]  # nothing half-written
 
 

@@ -54,8 +54,13 @@ def test_rebuilt_observation_equals_the_env_observation_bit_for_bit():
 
 @pytest.mark.parametrize(
     "task",
-    ["metaworld/button-press-v3", "metaworld/reach-v3", "metaworld/drawer-open-v3", "metaworld/door-open-v3",
-     "metaworld/pick-place-v3"],
+    [
+        "metaworld/button-press-v3",
+        "metaworld/reach-v3",
+        "metaworld/drawer-open-v3",
+        "metaworld/door-open-v3",
+        "metaworld/pick-place-v3",
+    ],
 )
 def test_expert_succeeds_on_real_env(task):
     env = state_env(task, seed=1)

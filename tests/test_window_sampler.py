@@ -48,8 +48,17 @@ def reference_windows(lengths, To, Tp, Ta, terminal=True):
             act = [100 * eid + min(max(i, 0), L - 1) + 0.5 for i in range(s, s + Tp)]
             pad = [not (0 <= i <= L - 1) for i in range(s, s + Tp)]
             last = L if terminal else L - 1
-            out.append(dict(ep=eid, t=t, obs=obs, act=act, pad=pad,
-                            next=100 * eid + min(t + 1, last), next_pad=t + 1 > last))
+            out.append(
+                {
+                    "ep": eid,
+                    "t": t,
+                    "obs": obs,
+                    "act": act,
+                    "pad": pad,
+                    "next": 100 * eid + min(t + 1, last),
+                    "next_pad": t + 1 > last,
+                }
+            )
     return out
 
 
@@ -65,9 +74,7 @@ def test_windows_match_reference(To, Tp, Ta, terminal):
     ref = reference_windows(LENGTHS, To, Tp, Ta, terminal)
     assert sampler.num_windows == len(ref)
     b = all_windows(sampler)
-    got = sorted(
-        zip(b["episode"].tolist(), b["step"].tolist(), range(len(ref))), key=lambda x: (x[0], x[1])
-    )
+    got = sorted(zip(b["episode"].tolist(), b["step"].tolist(), range(len(ref))), key=lambda x: (x[0], x[1]))
     ref = sorted(ref, key=lambda r: (r["ep"], r["t"]))
     for (ep, t, i), r in zip(got, ref):
         assert (ep, t) == (r["ep"], r["t"])
@@ -110,14 +117,14 @@ def test_keys_shapes_dtypes_and_device():
     assert b["next_is_pad"].shape == (5,)
     assert b.device == torch.device("cpu")
     no_next = WindowSampler(synthetic_table(), 2, 8, next_obs=False, batch_size=3).sample()
-    assert "next_obs" not in no_next.keys() and "next_is_pad" not in no_next.keys()
+    assert "next_obs" not in no_next.keys() and "next_is_pad" not in no_next.keys()  # noqa: SIM118
 
 
 def test_deterministic_given_seed_and_epochs_cover_all_windows():
     a = WindowSampler(synthetic_table(), 2, 4, batch_size=3, seed=7)
     b = WindowSampler(synthetic_table(), 2, 4, batch_size=3, seed=7)
     c = WindowSampler(synthetic_table(), 2, 4, batch_size=3, seed=8)
-    xa, xb, xc = a.sample(), b.sample(), c.sample()
+    xa, xb = a.sample(), b.sample()
     assert torch.equal(xa["action"], xb["action"])
     assert not all(torch.equal(a.sample()["action"], c.sample()["action"]) for _ in range(3))
     full = WindowSampler(synthetic_table(), 2, 4, batch_size=1, seed=0)

@@ -24,7 +24,8 @@ from __future__ import annotations
 
 import abc
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -33,13 +34,13 @@ from tensordict.nn import TensorDictModuleBase
 
 __all__ = [
     "Controller",
-    "ExpertPolicy",
     "ControllerFactory",
-    "register_expert",
-    "make_expert",
-    "registered_experts",
-    "get_sim",
+    "ExpertPolicy",
     "episode_controller_seed",
+    "get_sim",
+    "make_expert",
+    "register_expert",
+    "registered_experts",
 ]
 
 
@@ -52,7 +53,7 @@ class Controller(abc.ABC):
     """
 
     #: name -> per-step shape of extra float32 outputs written to ``("expert", name)``.
-    extra_specs: dict[str, tuple[int, ...]] = {}
+    extra_specs: ClassVar[dict[str, tuple[int, ...]]] = {}
 
     @abc.abstractmethod
     def reset(self, sim: Any, seed: int) -> None:
@@ -79,7 +80,7 @@ def register_expert(task_prefix_or_name: str, factory: ControllerFactory) -> Non
     if not isinstance(task_prefix_or_name, str) or not task_prefix_or_name:
         raise ValueError(f"task_prefix_or_name must be a non-empty string, got {task_prefix_or_name!r}")
     if not callable(factory):
-        raise ValueError(f"factory for {task_prefix_or_name!r} must be callable, got {type(factory).__name__}")
+        raise TypeError(f"factory for {task_prefix_or_name!r} must be callable, got {type(factory).__name__}")
     _REGISTRY[task_prefix_or_name] = factory
 
 
@@ -154,7 +155,7 @@ class ExpertPolicy(TensorDictModuleBase):
     def __init__(self, controller: Controller, env: Any, action_dim: int | None = None):
         super().__init__()
         if not isinstance(controller, Controller):
-            raise ValueError(f"controller must be an envs.experts.Controller, got {type(controller).__name__}")
+            raise TypeError(f"controller must be an envs.experts.Controller, got {type(controller).__name__}")
         self.controller = controller
         # Not an nn.Module child: moving/saving the policy must not touch the env (and envs are nn.Modules).
         object.__setattr__(self, "env", env)

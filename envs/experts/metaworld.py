@@ -58,7 +58,9 @@ class MetaWorldScriptedController(Controller):
     def __init__(self, env_name: str):
         policies = _policy_map()
         if env_name not in policies:
-            raise KeyError(f"no MetaWorld scripted policy for {env_name!r}; known: {', '.join(sorted(policies))}")
+            raise KeyError(
+                f"no MetaWorld scripted policy for {env_name!r}; known: {', '.join(sorted(policies))}"
+            )
         self.env_name = env_name
         self.policy = policies[env_name]()
         self._previous_frame: np.ndarray | None = None
