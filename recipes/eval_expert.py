@@ -17,7 +17,7 @@ import tyro
 from torchrl.collectors import Collector
 from tqdm import tqdm
 
-from envs.make_env import make_env
+from envs import make_env
 from envs.experts import make_expert
 
 

@@ -10,7 +10,7 @@ from torchrl.collectors import Collector
 from envs.experts import make_expert
 from envs.experts.adroit import pen_expert_factory
 from envs.experts.base import ExpertPolicy, get_sim
-from envs.make_env import make_env
+from envs import make_env
 
 torch.set_num_threads(1)
 
