@@ -23,10 +23,10 @@ fi
 PY=${PYTHON:-python3}
 if [ -n "${RL4D_CUDA:-}" ]; then
   # GPU machines: keep the CUDA torch that is already installed, add the fast backends.
-  "$PY" -m pip install -q -e ".[dev,text,gpu]"
+  "$PY" -m pip install -q --config-settings editable_mode=compat -e ".[dev,text,gpu]"
 else
   "$PY" -m pip install -q "torch==2.13.0"
-  "$PY" -m pip install -q -c scripts/constraints.txt -e ".[dev,text]"
+  "$PY" -m pip install -q -c scripts/constraints.txt --config-settings editable_mode=compat -e ".[dev,text]"
 fi
 "$PY" - <<'PY'
 import torch, torchrl, tensordict, mujoco, metaworld, gymnasium_robotics  # noqa: F401
