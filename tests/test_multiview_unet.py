@@ -202,3 +202,49 @@ def test_diffusers_vae_from_local_dir(tmp_path):
     assert codec.downsample == 2 and codec.latent_channels == 4
     z = codec.encode(torch.rand(1, 3, 16, 16))
     assert z.shape == (1, 4, 8, 8) and codec.decode(z).shape == (1, 3, 16, 16)
+
+
+def test_loss_module_and_cross_view_eval():
+    from tensordict import TensorDict
+
+    from encoders.diffuview.pretraining import MultiViewDiffusionLoss, evaluate_cross_view
+
+    batch = synthetic_multiview_batch(batch_size=2, num_views=3, height=16, width=16, seed=1)
+    model = _model()
+    td = TensorDict({"obs": TensorDict(batch, [2])}, [2])
+    out = MultiViewDiffusionLoss(model, prefix=("obs",))(td)
+    assert out["loss_mv_diffusion"].requires_grad and out["loss_mv_diffusion"] > 0
+    metrics = evaluate_cross_view(model, batch, num_sources=2, steps=2)
+    assert set(metrics) == {"psnr_diffusion", "psnr_warp"} and metrics["psnr_warp"] > 5
+    with pytest.raises(ValueError):
+        evaluate_cross_view(model, batch, num_sources=3)
+
+
+def test_observation_module_feeds_policy_head():
+    from tensordict import TensorDict
+
+    from agents.networks.moe_transformer import MoETransformerConfig, MoETransformerNoiseNet
+    from encoders.diffuview.observation import DiffuViewObservationEncoder, make_observation_module
+    from encoders.diffuview.qformer import FiLMQFormer
+    from encoders.diffuview.text import HashTextEncoder
+
+    b, to = 2, 2
+    views = synthetic_multiview_batch(
+        batch_size=b, num_views=to, height=24, width=24, seed=2
+    )  # frames ~ views
+    enc = DiffuViewUNetEncoder(_model())
+    qf = FiLMQFormer(enc.feature_channels, num_queries=4, dim=32, num_layers=1, text_dim=16)
+    module = make_observation_module(DiffuViewObservationEncoder(enc, qf))
+    obs = {
+        "pixels": (views["rgb"] * 255).to(torch.uint8).permute(0, 1, 3, 4, 2),
+        "depth": views["depth"],
+        "intrinsics": views["intrinsics"],
+        "extrinsics": views["extrinsics"],
+    }
+    text = HashTextEncoder(16).encode(["open the door", "close the drawer"])
+    td = module(TensorDict({"obs": TensorDict(obs, [b, to]), "instruction_emb": text}, [b]))
+    tokens = td["obs_tokens"]
+    assert tokens.shape == (b, to, 4, 32)
+    net = MoETransformerNoiseNet(MoETransformerConfig.quick(5, width=32, depth=1, obs_dim=32, lang_dim=16))
+    eps = net(torch.randn(b, 10, 5), torch.tensor([3, 50]), tokens, text)
+    assert eps.shape == (b, 10, 5)

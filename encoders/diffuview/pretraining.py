@@ -24,6 +24,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from tensordict import TensorDict
 from torch import nn
+from torchrl.objectives import LossModule
 
 from encoders.diffuview.conditioning import GeometryConditioner
 from encoders.diffuview.geometry import plucker_rays, scale_intrinsics, warp_sources
@@ -239,3 +240,40 @@ class MultiViewDiffusion(nn.Module):
         )
         mean = src["rgb"].mean(dim=(1, 3, 4))[:, None, :, None, None]
         return torch.where(mask.unsqueeze(2), rgb, mean.expand_as(rgb))
+
+
+class MultiViewDiffusionLoss(LossModule):
+    """TorchRL ``LossModule`` around ``MultiViewDiffusion.loss`` for the trainer.
+
+    Reads ``rgb`` (or ``pixels``), ``depth``, ``intrinsics``, ``extrinsics`` from ``prefix`` (``()`` = top level,
+    e.g. ``("obs",)`` for nested keys) of a ``[B]`` TensorDict with a view dimension; writes ``loss_mv_diffusion``
+    and the diagnostic ``num_sources``.
+    """
+
+    def __init__(self, model: MultiViewDiffusion, prefix: tuple[str, ...] = ()):
+        super().__init__()
+        self.model = model
+        self.prefix = tuple(prefix)
+
+    def forward(self, tensordict: TensorDict) -> TensorDict:
+        views = tensordict.get(self.prefix) if self.prefix else tensordict
+        return self.model.loss(views)
+
+
+@torch.no_grad()
+def evaluate_cross_view(
+    model: MultiViewDiffusion, batch: Mapping, num_sources: int = 1, steps: int = 20, seed: int = 0
+) -> dict[str, float]:
+    """Held-out cross-view metric: the first ``num_sources`` views are sources, the rest are generated.
+
+    Returns mean PSNR (dB) of the diffusion samples and of ``warp_baseline`` against the ground-truth targets.
+    """
+    views = batch["rgb"] if "rgb" in batch.keys() else batch["pixels"]  # noqa: SIM118 (TensorDict)
+    if not 1 <= num_sources < views.shape[1]:
+        raise ValueError(f"num_sources must be in [1, V-1] = [1, {views.shape[1] - 1}], got {num_sources}")
+    src = {k: batch[k][:, :num_sources] for k in batch.keys()}  # noqa: SIM118
+    tgt = {k: batch[k][:, num_sources:] for k in batch.keys()}  # noqa: SIM118
+    gt = model.resize_images(_get_images(tgt))
+    generated = model.sample(src, tgt, steps=steps, generator=torch.Generator().manual_seed(seed))
+    warped = model.warp_baseline(src, tgt)
+    return {"psnr_diffusion": psnr(generated, gt).mean().item(), "psnr_warp": psnr(warped, gt).mean().item()}
