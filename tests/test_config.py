@@ -126,3 +126,8 @@ def test_fingerprint_ignores_runtime_fields_only():
     assert config_fingerprint(runtime) == config_fingerprint(base)
     changed = dataclasses.replace(base, train=dataclasses.replace(base.train, lr=5e-4))
     assert config_fingerprint(changed) != config_fingerprint(base)
+
+
+def test_bare_resume_flag_is_shorthand():
+    assert parse_config(ExperimentConfig, PRESETS, ["--resume"]).train.resume is True
+    assert parse_config(ExperimentConfig, PRESETS, []).train.resume is False

@@ -242,6 +242,8 @@ def parse_config(
         argv: arguments without the program name; ``sys.argv[1:]`` when None.
         default_preset: preset used when ``--preset`` is not given; the class defaults when None.
 
+    ``--resume`` (bare) is shorthand for ``--train.resume True``.
+
     Returns the validated config. Unknown flags, bad values and failed validation print tyro's message and exit
     with status 2 (``SystemExit``); an unknown preset raises ``ValueError`` listing the valid names.
     """
@@ -250,6 +252,8 @@ def parse_config(
     presets = dict(presets or {})
     argv = list(sys.argv[1:] if argv is None else argv)
     name, rest = _pop_preset(argv)
+    if "--resume" in rest:  # shorthand for --train.resume True
+        rest = [a for a in rest if a != "--resume"] + ["--train.resume", "True"]
     name = name or default_preset
     if name is None:
         default = None
