@@ -142,10 +142,10 @@ def test_deformation_learns_rigid_motion():
     optim = torch.optim.Adam(model.parameters(), lr=2e-3)
     losses = []
     for step in range(400):
-        action = torch.cat((torch.rand(16, 3) * 0.1 - 0.05, torch.rand(16, 1) * 1.0 - 0.5), -1)
+        action = torch.cat((torch.rand(8, 3) * 0.1 - 0.05, torch.rand(8, 1) * 1.0 - 0.5), -1)
         means, quats = target(action)
-        batch = Gaussians(points.expand(16, -1, -1), base.quats.expand(16, -1, -1), base.scales.expand(16, -1, -1),
-                          base.opacities.expand(16, -1), base.colors.expand(16, -1, -1))
+        batch = Gaussians(points.expand(8, -1, -1), base.quats.expand(8, -1, -1), base.scales.expand(8, -1, -1),
+                          base.opacities.expand(8, -1), base.colors.expand(8, -1, -1))
         pred = model(batch, None, action)
         quat_err = 1 - (pred.quats * quats).sum(-1).abs()
         loss = (pred.means - means).square().sum(-1).mean() + 0.01 * quat_err.mean()
