@@ -52,6 +52,7 @@ __all__ = [
     "demo_cache_key",
     "longest_success_run",
     "replay_episode",
+    "success_held_at",
 ]
 
 FORMAT_VERSION = 1
@@ -99,8 +100,15 @@ def expert_version(task: str) -> str:
 
 
 def demo_config(
-    task: str, num_episodes: int, seed: int, env_kwargs: dict | None, min_success_steps: int, version: str
+    task: str,
+    num_episodes: int,
+    seed: int,
+    env_kwargs: dict | None,
+    min_success_steps: int,
+    version: str,
+    stop_after_success: bool = False,
 ) -> dict:
+    """Everything that changes the collected data (hashed into the cache key)."""
     return _canonical(
         {
             "task": task,
@@ -108,6 +116,7 @@ def demo_config(
             "seed": int(seed),
             "env_kwargs": dict(env_kwargs or {}),
             "min_success_steps": int(min_success_steps),
+            "stop_after_success": bool(stop_after_success),
             "expert_version": version,
             "format_version": FORMAT_VERSION,
         }
@@ -118,6 +127,16 @@ def demo_cache_key(config: dict) -> str:
     """16 hex digits of the SHA-256 of the canonical JSON of a :func:`demo_config`."""
     blob = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def success_held_at(success: torch.Tensor, min_steps: int) -> int | None:
+    """First index at which ``success`` (1-d bool) has been ``True`` for ``min_steps`` consecutive entries."""
+    run = 0
+    for i, flag in enumerate(success.reshape(-1).tolist()):
+        run = run + 1 if flag else 0
+        if run >= min_steps:
+            return i
+    return None
 
 
 def longest_success_run(success: torch.Tensor) -> int:
@@ -332,6 +351,7 @@ def collect_demos(
     max_attempts: int | None = None,
     rebuild: bool = False,
     progress: bool = True,
+    stop_after_success: bool = False,
 ) -> DemoDataset:
     """Expert demonstrations for ``task``: ``num_episodes`` successful episodes, cached on disk.
 
@@ -340,6 +360,10 @@ def collect_demos(
     At most ``max_attempts`` episodes (default ``3 * num_episodes``) are tried; fewer successes raise
     ``RuntimeError`` saying how many succeeded. A cache folder with the same key is reused (after checking it);
     ``rebuild=True`` replaces it. Same arguments -> identical demos.
+
+    With ``stop_after_success=True`` each stored episode ends at the step where its success has been held for
+    ``min_success_steps`` steps (the rest of the env episode is dropped): several MetaWorld scripted policies
+    succeed and then undo it before the episode's end (see docs/data.md), which is poor imitation data.
 
     Args:
         task: task name (``"metaworld/button-press-v3"``, ``"adroit/door"``, ...).
@@ -356,7 +380,9 @@ def collect_demos(
     env_kwargs = dict(env_kwargs or {})
     if "seed" in env_kwargs:
         raise ValueError("pass the seed as collect_demos(seed=...), not inside env_kwargs")
-    config = demo_config(task, num_episodes, seed, env_kwargs, min_success_steps, expert_version(task))
+    config = demo_config(
+        task, num_episodes, seed, env_kwargs, min_success_steps, expert_version(task), stop_after_success
+    )
     key = demo_cache_key(config)
     task_dir = demo_cache_dir(cache_dir) / task.replace("/", "__")
     target = task_dir / key
@@ -413,8 +439,11 @@ def _collect_into(
             for traj in _iter_episodes(collector):
                 tried += 1
                 success = traj.get(("next", "success")).reshape(-1)
-                run = longest_success_run(success)
-                if run >= min_steps:
+                held_at = success_held_at(success, min_steps)
+                if held_at is not None:
+                    if config["stop_after_success"]:
+                        traj, success = traj[: held_at + 1], success[: held_at + 1]
+                    run = longest_success_run(success)
                     rows = _episode_rows(traj, obs_keys, extra_keys, episode=len(kept))
                     episode_seed = int(traj.get("episode_seed").reshape(-1)[0])
                     rows.set("episode_seed", torch.full((rows.shape[0],), episode_seed, dtype=torch.int64))

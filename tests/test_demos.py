@@ -192,3 +192,25 @@ def test_rendered_demos_replay_to_identical_observations(tmp_path):
     ep = ds.episode(0)
     for key in ("pixels", "point_cloud", "agent_pos"):
         assert torch.equal(rows[key], ep[key].as_subclass(torch.Tensor)), key
+
+
+def test_stop_after_success_ends_episodes_once_success_is_held(state_demos, tmp_path):
+    ds = collect_demos(
+        TASK,
+        1,
+        seed=0,
+        env_kwargs=STATE_KWARGS,
+        cache_dir=tmp_path,
+        progress=False,
+        stop_after_success=True,
+        min_success_steps=4,
+    )
+    full = state_demos.episode(0)  # same seed, same first episode, not truncated
+    first = state_demos.metadata["episodes"][0]["first_success_step"]
+    L = ds.episode_lengths[0]
+    assert L == first + 3 < STEPS  # success first seen after `first` actions, held for 4 observations
+    ep = ds.episode(0)
+    assert ep["success"].reshape(-1)[-4:].all() and not ep["success"].reshape(-1)[-5]
+    assert torch.equal(ep["action"][:-1], full["action"][:L])
+    assert torch.equal(ep["agent_pos"], full["agent_pos"][: L + 1])
+    assert ds.path.name != state_demos.path.name
