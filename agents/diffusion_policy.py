@@ -9,6 +9,7 @@ and de-normalised on the way out; observation normalisation lives in the encoder
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 
 import torch
@@ -80,7 +81,7 @@ class DiffusionPolicy(nn.Module):
         self.sample_scheduler = DDIMScheduler(**sched, set_alpha_to_one=True, steps_offset=0)
 
     # --- normalisation -------------------------------------------------------------------------------------------
-    def fit_normalizers(self, data: Mapping) -> "DiffusionPolicy":
+    def fit_normalizers(self, data: Mapping) -> DiffusionPolicy:
         """Fit action and observation normalisers from flat demonstration data ``{key: [T, ...]}``.
 
         ``data`` may be a TensorDict (e.g. ``replay_buffer[:]``) or a dict; it needs ``action`` and every obs key
@@ -111,9 +112,11 @@ class DiffusionPolicy(nn.Module):
             (condition.shape[0], self.horizon, self.action_dim), generator=generator,
             device=condition.device if generator is None else generator.device, dtype=condition.dtype,
         ).to(condition.device)
-        for t in scheduler.timesteps:
-            model_out = self.noise_net(x, t.to(condition.device), condition)
-            x = scheduler.step(model_out, t, x).prev_sample
+        reuse = getattr(self.noise_net, "reuse_kernels", None)
+        with reuse() if reuse is not None and not torch.is_grad_enabled() else contextlib.nullcontext():
+            for t in scheduler.timesteps:
+                model_out = self.noise_net(x, t.to(condition.device), condition)
+                x = scheduler.step(model_out, t, x).prev_sample
         return x
 
     @torch.no_grad()

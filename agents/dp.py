@@ -60,11 +60,11 @@ class DPConfig:
             raise ValueError(f"image_pool must be 'spatial_softmax' or 'avg', got {self.image_pool!r}")
 
     @classmethod
-    def paper(cls, **overrides) -> "DPConfig":
+    def paper(cls, **overrides) -> DPConfig:
         return replace(cls(), **overrides)
 
     @classmethod
-    def quick(cls, **overrides) -> "DPConfig":
+    def quick(cls, **overrides) -> DPConfig:
         return replace(cls(down_dims=(128, 256, 384), blocks_per_level=1), **overrides)
 
 

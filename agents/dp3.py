@@ -60,6 +60,7 @@ class DP3Config:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
+    sparse_point_backward: bool = True    # same gradients, back-prop only through max-pool winners (point_cloud)
     point_features_key: str | None = None  # e.g. "point_features" to expose per-point features (DP4)
     extra: dict = field(default_factory=dict)  # free-form notes for recipes; unused here
 
@@ -80,12 +81,12 @@ class DP3Config:
             raise ValueError(f"down_dims {self.down_dims} must be divisible by n_groups={self.n_groups}")
 
     @classmethod
-    def paper(cls, **overrides) -> "DP3Config":
+    def paper(cls, **overrides) -> DP3Config:
         """DP3's Adroit settings: UNet 512/1024/2048, horizon 4, To 2, Ta 3, DDIM 10 of 100, sample prediction."""
         return replace(cls(), **overrides)
 
     @classmethod
-    def quick(cls, **overrides) -> "DP3Config":
+    def quick(cls, **overrides) -> DP3Config:
         """DP3's simple_dp3 UNet (128/256/384, one residual block per level, 7.46M params) for CPU runs."""
         return replace(cls(down_dims=(128, 256, 384), blocks_per_level=1), **overrides)
 
@@ -124,7 +125,8 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
         norm_dims[cfg.point_cloud_key] = 3
     encoder = ObservationEncoder(
         {
-            cfg.point_cloud_key: PointCloudEncoder(channels, cfg.pc_out_dim, cfg.pc_hidden_dims),
+            cfg.point_cloud_key: PointCloudEncoder(channels, cfg.pc_out_dim, cfg.pc_hidden_dims,
+                                                       cfg.sparse_point_backward),
             cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims),
         },
         shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),

@@ -48,7 +48,7 @@ class MinMaxNormalizer(nn.Module):
         return getattr(self, f"scale_{name}"), getattr(self, f"offset_{name}")
 
     @torch.no_grad()
-    def fit(self, data: Mapping) -> "MinMaxNormalizer":
+    def fit(self, data: Mapping) -> MinMaxNormalizer:
         """Fit every key from ``data[key]`` ``[..., >=D]`` (all leading axes are samples); returns self."""
         for key, d in self.dims.items():
             if key not in data.keys():

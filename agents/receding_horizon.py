@@ -133,7 +133,7 @@ class RecedingHorizonPolicy(TensorDictSequential):
 
     @classmethod
     def from_policy(cls, policy, generator: torch.Generator | None = None,
-                    action_key: str = "action") -> "RecedingHorizonPolicy":
+                    action_key: str = "action") -> RecedingHorizonPolicy:
         """Wrap a :class:`~agents.diffusion_policy.DiffusionPolicy` with its own To/Ta and obs keys."""
         return cls(policy.predict_action, policy.obs_encoder.obs_keys, policy.n_obs_steps, policy.n_action_steps,
                    action_key=action_key, generator=generator)

@@ -19,9 +19,14 @@ class PointCloudEncoder(nn.Module):
             cloud can feed an xyz encoder.
         out_dim: pooled feature size (64 in DP3).
         hidden_dims: per-point MLP widths (64, 128, 256 in DP3).
+        sparse_backward: in training, find each cloud's max-pool winners without autograd, then rerun the MLP with
+            autograd only on those points (about 100 of 512). The pooled output and every gradient are the same
+            (the max-pool sends gradient to its winners only and the MLP is per point), at a fraction of the
+            cost of back-propagating through all points.
     """
 
-    def __init__(self, in_channels: int = 3, out_dim: int = 64, hidden_dims: tuple[int, ...] = (64, 128, 256)):
+    def __init__(self, in_channels: int = 3, out_dim: int = 64, hidden_dims: tuple[int, ...] = (64, 128, 256),
+                 sparse_backward: bool = True):
         super().__init__()
         if in_channels < 1:
             raise ValueError(f"in_channels must be >= 1, got {in_channels}")
@@ -35,6 +40,7 @@ class PointCloudEncoder(nn.Module):
         self.in_channels = in_channels
         self.out_dim = out_dim
         self.point_dim = width
+        self.sparse_backward = sparse_backward
 
     def _check(self, points: torch.Tensor) -> torch.Tensor:
         if points.ndim < 2 or points.shape[-1] < self.in_channels:
@@ -51,4 +57,18 @@ class PointCloudEncoder(nn.Module):
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``[..., N, C] -> [..., out_dim]``."""
-        return self.forward_points(points)[1]
+        needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+        if not (self.sparse_backward and needs_grad):
+            return self.forward_points(points)[1]
+        x = self._check(points)
+        lead, n = x.shape[:-2], x.shape[-2]
+        flat = x.reshape(-1, n, x.shape[-1])  # [M, N, C]
+        with torch.no_grad():
+            winners = self.point_mlp(flat).argmax(dim=-2)  # [M, point_dim]: the point holding each channel's max
+            is_winner = torch.zeros(flat.shape[:2], dtype=torch.int8, device=x.device).scatter_(1, winners, 1)
+            k = int(is_winner.sum(1).max())
+            # winners first; the rest of the first k are ordinary points, which cannot change a max over all points
+            subset = torch.argsort(is_winner, dim=1, descending=True, stable=True)[:, :k]
+        picked = flat.gather(1, subset.unsqueeze(-1).expand(-1, -1, flat.shape[-1]))  # [M, k, C]
+        pooled = self.projection(self.point_mlp(picked).max(dim=-2).values)
+        return pooled.reshape(*lead, self.out_dim)

@@ -27,6 +27,21 @@ def test_point_cloud_encoder_pooled_and_per_point():
         PointCloudEncoder(6, 64)(torch.randn(2, 10, 3))
 
 
+def test_sparse_backward_matches_dense():
+    torch.manual_seed(0)
+    sparse = PointCloudEncoder(3, 16, sparse_backward=True)
+    dense = PointCloudEncoder(3, 16, sparse_backward=False)
+    dense.load_state_dict(sparse.state_dict())
+    pts = torch.randn(2, 3, 200, 3)
+    out_s, out_d = sparse(pts), dense(pts)
+    assert out_s.shape == (2, 3, 16) and torch.allclose(out_s, out_d, atol=1e-5)
+    weights = torch.randn(2, 3, 16)
+    (out_s * weights).sum().backward()
+    (out_d * weights).sum().backward()
+    for (name, ps), pd in zip(sparse.named_parameters(), dense.parameters()):
+        assert torch.allclose(ps.grad, pd.grad, atol=1e-4, rtol=1e-4), name
+
+
 def test_state_encoder():
     enc = StateEncoder(24, (64, 64))
     assert enc(torch.randn(3, 2, 24)).shape == (3, 2, 64)

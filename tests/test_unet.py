@@ -53,10 +53,10 @@ def test_fast_path_same_outputs_and_grads(horizon):
     out_f.square().sum().backward()
     for (n, pr), pf in zip(ref.named_parameters(), fast.parameters()):
         assert torch.allclose(pr.grad, pf.grad, atol=1e-4, rtol=1e-4), n
-    with torch.no_grad():  # cached trimmed kernels follow weight updates
+    with torch.no_grad(), fast.reuse_kernels():  # kernels trimmed once, reused across calls
         assert torch.allclose(fast(x, t, c), out_f, atol=1e-5)
-        for p in fast.parameters():
-            p.mul_(1.1)
-        for p in ref.parameters():
-            p.mul_(1.1)
+        assert torch.allclose(fast(x, t, c), out_f, atol=1e-5)
+    with torch.no_grad():  # outside the block weight updates are always seen
+        for p in list(fast.parameters()) + list(ref.parameters()):
+            p.data.mul_(1.1)
         assert torch.allclose(fast(x, t, c), ref(x, t, c), atol=1e-4)

@@ -19,6 +19,7 @@ convolution is slow for such tiny lengths. ``fast_short_conv=False`` gives the p
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -38,23 +39,65 @@ def trimmed_taps(weight: torch.Tensor, length: int) -> tuple[torch.Tensor, int]:
     return weight[:, :, half - used: half + used + 1].contiguous(), used
 
 
+# Sequences up to this length use the matrix-product (im2col) formulation of the 'same' convolution and of the
+# up-sampling transposed convolution: PyTorch's CPU convolution takes a slow generic path for such short inputs.
+SHORT_LENGTH = 8
+
+
 def short_conv1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, used: int) -> torch.Tensor:
     """Stride-1 'same' conv of ``x [B, C_in, L]`` with an (already trimmed) kernel of ``2 * used + 1`` taps.
 
     Taps further than ``L - 1`` from the centre multiply zero padding at every output position, so a kernel
-    trimmed by :func:`trimmed_taps` gives exactly ``F.conv1d(x, full_weight, bias, padding=k // 2)``. A single tap
-    (length 1) runs as a matrix product, which PyTorch's CPU convolution does much more slowly.
+    trimmed by :func:`trimmed_taps` gives exactly ``F.conv1d(x, full_weight, bias, padding=k // 2)``. It runs as
+    one matrix product over the ``[B * L, C_in * taps]`` patches (im2col).
     """
+    b, c, length = x.shape
+    taps = weight.shape[-1]
     if used == 0:
-        return F.linear(x.transpose(1, 2), weight[:, :, 0], bias).transpose(1, 2)
-    return F.conv1d(x, weight, bias, padding=used)
+        cols = x.transpose(1, 2).reshape(b * length, c)
+    else:
+        cols = F.pad(x, (used, used)).unfold(2, taps, 1).transpose(1, 2).reshape(b * length, c * taps)
+    w = weight.reshape(weight.shape[0], c * taps)
+    y = F.linear(cols, w, bias)
+    return y.view(b, length, -1).transpose(1, 2)
+
+
+def short_conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
+                           padding: int) -> torch.Tensor:
+    """``F.conv_transpose1d`` as a matrix product followed by an overlap-add (col2im via ``F.fold``).
+
+    x ``[B, C_in, L]``, weight ``[C_in, C_out, k]`` -> ``[B, C_out, (L - 1) * stride - 2 * padding + k]``.
+    """
+    b, c, length = x.shape
+    c_out, k = weight.shape[1], weight.shape[2]
+    cols = x.transpose(1, 2).reshape(b * length, c) @ weight.reshape(c, c_out * k)  # [B*L, C_out*k]
+    cols = cols.view(b, length, c_out * k).transpose(1, 2)  # [B, C_out*k, L]
+    out_len = (length - 1) * stride - 2 * padding + k
+    y = F.fold(cols, output_size=(1, out_len), kernel_size=(1, k),
+               stride=(1, stride), padding=(0, padding)).view(b, c_out, out_len)
+    return y if bias is None else y + bias[:, None]
+
+
+class ShortConvTranspose1d(nn.ConvTranspose1d):
+    """ConvTranspose1d using :func:`short_conv_transpose1d` on short inputs (same parameters and state_dict)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int, padding: int,
+                 fast: bool = True):
+        super().__init__(in_channels, out_channels, kernel_size, stride=stride, padding=padding)
+        self.fast = fast
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fast and x.shape[-1] <= SHORT_LENGTH:
+            return short_conv_transpose1d(x, self.weight, self.bias, self.stride[0], self.padding[0])
+        return super().forward(x)
 
 
 class SameConv1d(nn.Conv1d):
     """Stride-1 'same' Conv1d that skips padding-only taps on short inputs (same parameters and state_dict).
 
-    Without gradients (sampling) the trimmed kernels are cached and rebuilt only when the weight changes
-    (its in-place version counter moves, e.g. after an optimiser step or ``load_state_dict``).
+    Inside :meth:`ConditionalUnet1D.reuse_kernels` (one action chunk's denoising loop, no gradients) the trimmed
+    kernels are built once and reused at every step; outside it they are sliced at each call, so weight updates
+    (optimiser, EMA, ``load_state_dict``) can never meet a stale copy.
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, fast: bool = True):
@@ -62,26 +105,19 @@ class SameConv1d(nn.Conv1d):
             raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}")
         super().__init__(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
         self.fast = fast
-        self._tap_cache: dict[int, tuple[int, torch.Tensor, torch.Tensor, int]] = {}
+        self.kernel_cache: dict[int, tuple[torch.Tensor, int]] | None = None  # {length: (kernel, used)}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        half = self.kernel_size[0] // 2
         length = x.shape[-1]
-        if not self.fast or length > half:
-            self._tap_cache.clear()
+        if not self.fast or length > SHORT_LENGTH:
             return super().forward(x)
-        if torch.is_grad_enabled() and self.weight.requires_grad:
+        if self.kernel_cache is None or torch.is_grad_enabled():
             weight, used = trimmed_taps(self.weight, length)
             return short_conv1d(x, weight, self.bias, used)
-        hit = self._tap_cache.get(length)
-        if (hit is None or hit[0] != self.weight._version or hit[1] is not self.weight
-                or hit[2].device != self.weight.device or hit[2].dtype != self.weight.dtype):
-            weight, used = trimmed_taps(self.weight.detach(), length)
-            if used == 0:
-                weight = weight[:, :, :1].contiguous()
-            hit = (self.weight._version, self.weight, weight, used)
-            self._tap_cache[length] = hit
-        return short_conv1d(x, hit[2], self.bias, hit[3])
+        hit = self.kernel_cache.get(length)
+        if hit is None:
+            hit = self.kernel_cache[length] = trimmed_taps(self.weight.detach(), length)
+        return short_conv1d(x, hit[0], self.bias, hit[1])
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -188,10 +224,23 @@ class ConditionalUnet1D(nn.Module):
             self.up_modules.append(nn.ModuleList([
                 ConditionalResidualBlock1D(c_out * 2, c_in, cond_dim, k, g, f),
                 ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f) if blocks_per_level == 2 else None,
-                nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1),
+                ShortConvTranspose1d(c_in, c_in, 4, stride=2, padding=1, fast=f),
             ]))
         start = down_dims[0]
         self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f), nn.Conv1d(start, input_dim, 1))
+
+    @contextlib.contextmanager
+    def reuse_kernels(self):
+        """Within this block (no gradients, weights unchanged) short-sequence conv kernels are trimmed once and
+        reused, e.g. across the denoising steps of one action chunk."""
+        convs = [m for m in self.modules() if isinstance(m, SameConv1d)]
+        for m in convs:
+            m.kernel_cache = {}
+        try:
+            yield self
+        finally:
+            for m in convs:
+                m.kernel_cache = None
 
     def check_horizon(self, horizon: int) -> None:
         """Raise ValueError unless the UNet can down- and up-sample a sequence of this length exactly."""
