@@ -5,7 +5,10 @@ Batch: 256 windows of 16 steps. SliceSampler (in a ReplayBuffer over an in-memor
 ``LazyMemmapStorage`` as demos are stored) returns 256x16 rows of every key; WindowSampler returns
 ``obs [256, 2, ...]``, ``action [256, 16, 26]``, ``next_obs [256, ...]`` (what training reads).
 
-    python benchmarks/sampler_speed.py [--episodes 10 --steps 200 --batches 10]
+    python benchmarks/sampler_speed.py [--episodes 10 --steps 200 --batches 10 --device cpu]
+
+With ``--device cuda`` both samplers deliver their batch on the GPU (SliceSampler's moved after sampling,
+WindowSampler's gathered from a copy of the table on the GPU).
 """
 
 from __future__ import annotations
@@ -40,12 +43,18 @@ def make_table(episodes: int, steps: int) -> TensorDict:
     )
 
 
-def time_it(fn, batches: int) -> float:
+def time_it(fn, batches: int, device: torch.device) -> float:
+    def sync():
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+
     fn()  # warm-up
+    sync()
     times = []
     for _ in range(batches):
         t0 = time.perf_counter()
         fn()
+        sync()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
 
@@ -61,8 +70,10 @@ def main() -> None:
     parser.add_argument("--n-obs-steps", type=int, default=2)
     parser.add_argument("--batches", type=int, default=10)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
     table = make_table(args.episodes, args.steps)
     n = table.shape[0]
 
@@ -78,7 +89,7 @@ def main() -> None:
                 batch_size=args.batch * args.horizon,
             )
             rb.extend(table)
-            results[name] = time_it(rb.sample, args.batches)
+            results[name] = time_it(lambda rb=rb: rb.sample().to(device), args.batches, device)
 
         sampler = WindowSampler(
             table,
@@ -87,8 +98,22 @@ def main() -> None:
             keys=("agent_pos", "point_cloud"),
             batch_size=args.batch,
             seed=0,
+            device=device,
         )
-        results["WindowSampler, in memory"] = time_it(sampler.sample, args.batches)
+        results["WindowSampler, in memory"] = time_it(sampler.sample, args.batches, device)
+        same_rows = WindowSampler(
+            table,
+            n_obs_steps=args.horizon,
+            horizon=args.horizon,
+            keys=("agent_pos", "point_cloud"),
+            batch_size=args.batch,
+            seed=0,
+            device=device,
+        )
+        # Every key at all Tp steps, like SliceSampler: shows the gain that is not just "fetch fewer frames".
+        results[f"WindowSampler, To={args.horizon} (all rows)"] = time_it(
+            same_rows.sample, args.batches, device
+        )
         mm = table.memmap(f"{tmp}/table")
         lazy = WindowSampler(
             mm,
@@ -98,12 +123,14 @@ def main() -> None:
             batch_size=args.batch,
             seed=0,
             in_memory=False,
+            device=device,
         )
-        results["WindowSampler, memory-mapped"] = time_it(lazy.sample, args.batches)
+        results["WindowSampler, memory-mapped"] = time_it(lazy.sample, args.batches, device)
 
     print(
         f"{args.episodes} episodes x {args.steps} steps, batch {args.batch} x {args.horizon}, "
-        f"To={args.n_obs_steps}, 512x6 cloud, 24-d state, 26-d action, {args.threads} thread(s); median of "
+        f"To={args.n_obs_steps}, 512x6 cloud, 24-d state, 26-d action, {args.threads} thread(s), "
+        f"device {device}; median of "
         f"{args.batches} batches"
     )
     reference = results["SliceSampler, LazyTensorStorage"]
