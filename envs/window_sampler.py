@@ -22,8 +22,8 @@ storage, and the buffer then gathers every key at every index. This batch has th
 frames, ``Tp`` actions, one next frame), so a sampler would have to fetch all ``Tp`` (+1) frames of the point
 clouds/images and drop most of them -- that over-fetch is a large part of why ``SliceSampler`` is slow here.
 ``WindowSampler`` precomputes the valid starts once and gathers each key group with ``index_select`` from
-whole-dataset tensors (kept in memory, optionally on the training device): ~90x faster for a DP3-shaped
-batch on the project CPU.
+whole-dataset tensors (kept in memory, optionally on the training device): 20-90x faster than SliceSampler
+for a DP3-shaped batch on the project CPU (``benchmarks/sampler_speed.py``).
 (``benchmarks/sampler_speed.py``).
 """
 
