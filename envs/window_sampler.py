@@ -24,7 +24,6 @@ clouds/images and drop most of them -- that over-fetch is a large part of why ``
 ``WindowSampler`` precomputes the valid starts once and gathers each key group with ``index_select`` from
 whole-dataset tensors (kept in memory, optionally on the training device): 20-90x faster than SliceSampler
 for a DP3-shaped batch on the project CPU (``benchmarks/sampler_speed.py``).
-(``benchmarks/sampler_speed.py``).
 """
 
 from __future__ import annotations
