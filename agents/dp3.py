@@ -24,7 +24,7 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
 from agents.losses.diffusion_loss import DiffusionLoss
@@ -62,7 +62,6 @@ class DP3Config:
     fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
     sparse_point_backward: bool = True    # same gradients, back-prop only through max-pool winners (point_cloud)
     point_features_key: str | None = None  # e.g. "point_features" to expose per-point features (DP4)
-    extra: dict = field(default_factory=dict)  # free-form notes for recipes; unused here
 
     def __post_init__(self):
         self.down_dims = tuple(self.down_dims)

@@ -109,6 +109,26 @@ def test_timeline_batched_envs_with_reset_through_collector():
     assert mid[0].tolist() == [[0.0, 5.0], [0.0, 6.0]]
 
 
+def test_real_diffusion_policy_rollout_is_reproducible():
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.networks.conditional_unet1d import ConditionalUnet1D
+    from encoders.observation import ObservationEncoder
+    from encoders.state import StateEncoder
+
+    torch.manual_seed(0)
+    enc = ObservationEncoder({"agent_pos": StateEncoder(2, (16,))}, {"agent_pos": (2,)}, n_obs_steps=2)
+    policy = DiffusionPolicy(enc, ConditionalUnet1D(2, enc.out_dim, 16, (16, 32, 64)), 2, 4, 2, 3,
+                             prediction_type="sample").eval()
+    runs = []
+    for _ in range(2):
+        env = TransformedEnv(CounterEnv([4, 6]), InitTracker())
+        rh = RecedingHorizonPolicy.from_policy(policy, generator=torch.Generator().manual_seed(7))
+        runs.append(env.rollout(7, rh, break_when_any_done=False))
+    assert runs[0]["action"].shape == (2, 7, 2)
+    assert torch.equal(runs[0]["action"], runs[1]["action"])
+    assert runs[0]["obs", "agent_pos"].shape == (2, 7, 2, 2)
+
+
 def test_missing_init_tracker_is_a_clear_error():
     env = CounterEnv([5])
     policy = RecedingHorizonPolicy(ChunkRecorder(4), ["agent_pos"], 2, 3)
