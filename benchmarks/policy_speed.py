@@ -91,6 +91,7 @@ def main():
     parser.add_argument("--reps", type=int, default=5, help="latency repetitions (median)")
     parser.add_argument("--train-reps", type=int, default=2, help="training-step repetitions (median)")
     parser.add_argument("--batches", nargs="+", type=int, default=[32, 128])
+    parser.add_argument("--no-train", action="store_true", help="latency only")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
@@ -114,7 +115,7 @@ def main():
               f" | plain-eager ref {ref_ms:7.1f} ({ref_cpu:7.1f}) ms = {ref_ms / our_ms:.2f}x ({ref_cpu / our_cpu:.2f}x)"
               f" | DP3 code {dp3['latency_ms']:.0f} ms = {dp3['latency_ms'] / our_ms:.2f}x "
               f"({dp3['latency_ms'] / our_cpu:.2f}x), other run")
-        for b in args.batches:
+        for b in [] if args.no_train else args.batches:
             warm = not (name == "paper" and b >= 128)  # the b32 run already warmed the paper model
             ref_s, ref_c = train_step_s(ref_policy, ref_loss, device, b, args.train_reps, fused=False, warmup=warm)
             our_s, our_c = train_step_s(policy, loss, device, b, args.train_reps, fused=True, warmup=warm)

@@ -154,9 +154,10 @@ class ConditionalResidualBlock1D(nn.Module):
         self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
         self.c_out = c_out
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
+        """``film``: this block's precomputed ``self.film(cond)`` ``[B, 2*C_out]`` (see ``reuse_kernels``)."""
         h = self.block1(x)
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+        scale, bias = (self.film(cond) if film is None else film).unsqueeze(-1).chunk(2, dim=1)
         h = self.block2(scale * h + bias)
         return h + self.residual(x)
 
@@ -197,6 +198,8 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"every down_dims width must be divisible by n_groups={n_groups}; {bad} are not")
         self.input_dim = input_dim
         self.down_dims = down_dims
+        self.fast_short_conv = fast_short_conv
+        self._film_cat: tuple | None = None
         self.n_downsamples = len(down_dims) - 1
         dsed = diffusion_step_embed_dim
         self.step_encoder = nn.Sequential(
@@ -236,11 +239,23 @@ class ConditionalUnet1D(nn.Module):
         convs = [m for m in self.modules() if isinstance(m, SameConv1d)]
         for m in convs:
             m.kernel_cache = {}
+        if self.fast_short_conv:
+            blocks = self._res_blocks()
+            with torch.no_grad():  # every block's FiLM Linear as one matrix product (they all read Mish(cond))
+                self._film_cat = (torch.cat([b.film[1].weight for b in blocks]),
+                                  torch.cat([b.film[1].bias for b in blocks]), [2 * b.c_out for b in blocks])
         try:
             yield self
         finally:
             for m in convs:
                 m.kernel_cache = None
+            self._film_cat = None
+
+    def _res_blocks(self) -> list[ConditionalResidualBlock1D]:
+        """Residual blocks in the order ``forward`` runs them."""
+        order = [b for level in self.down_modules for b in level[:2]] + list(self.mid_modules)
+        order += [b for level in self.up_modules for b in level[:2]]
+        return [b for b in order if b is not None]
 
     def check_horizon(self, horizon: int) -> None:
         """Raise ValueError unless the UNet can down- and up-sample a sequence of this length exactly."""
@@ -261,17 +276,22 @@ class ConditionalUnet1D(nn.Module):
         timestep = timestep.to(sample.device).reshape(-1).expand(batch)
         cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
 
+        films = iter([None] * 64)
+        if self._film_cat is not None and not torch.is_grad_enabled():
+            weight, bias, sizes = self._film_cat
+            films = iter(F.linear(F.mish(cond), weight, bias).split(sizes, dim=1))
+
         x = sample.transpose(1, 2)  # [B, A, T]
         skips = []
         for res1, res2, down in self.down_modules:
-            x = res1(x, cond)
-            x = res2(x, cond) if res2 is not None else x
+            x = res1(x, cond, next(films))
+            x = res2(x, cond, next(films)) if res2 is not None else x
             skips.append(x)
             x = down(x)
         for res in self.mid_modules:
-            x = res(x, cond)
+            x = res(x, cond, next(films))
         for res1, res2, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
-            x = res1(x, cond)
-            x = up(res2(x, cond) if res2 is not None else x)
+            x = res1(x, cond, next(films))
+            x = up(res2(x, cond, next(films)) if res2 is not None else x)
         return self.final_conv(x).transpose(1, 2)
