@@ -183,6 +183,13 @@ def test_tiny_autoencoder_trains_and_vae_path_errors(tmp_path):
     assert ae.decode(z).shape == images.shape
     with pytest.raises(ValueError):
         ae.encode(torch.rand(1, 3, 10, 16))
+    # inside the diffusion model the codec is frozen: the diffusion loss must not reshape the latents
+    cfg = MultiViewUNetConfig(channels=(16, 32), attention_levels=(False, True), groups=4)
+    model = MultiViewDiffusion(ae, cfg, conditioner_hidden=8)
+    batch = synthetic_multiview_batch(batch_size=2, num_views=2, height=16, width=16, seed=1)
+    model.loss(batch)["loss_mv_diffusion"].backward()
+    assert all(p.grad is None for p in ae.parameters())
+    assert model.unet.conv_in.weight.grad is not None
     with pytest.raises(FileNotFoundError):
         DiffusersVAELatent.from_local_path(tmp_path / "no_vae")
 
@@ -248,3 +255,24 @@ def test_observation_module_feeds_policy_head():
     net = MoETransformerNoiseNet(MoETransformerConfig.quick(5, width=32, depth=1, obs_dim=32, lang_dim=16))
     eps = net(torch.randn(b, 10, 5), torch.tensor([3, 50]), tokens, text)
     assert eps.shape == (b, 10, 5)
+
+
+def test_sampler_recovers_targets_with_an_oracle_denoiser():
+    """With a denoiser that returns the exact noise for the true target latents, DDIM must land on the targets."""
+    batch = synthetic_multiview_batch(batch_size=1, num_views=3, height=16, width=16, seed=4)
+    model = _model().eval()
+    src = {k: x[:, :1] for k, x in batch.items()}
+    tgt = {k: x[:, 1:] for k, x in batch.items()}
+    gt = model.resize_images(tgt["rgb"])
+    x0 = model.encode_latents(gt)
+    alphas = model.noise_scheduler.alphas_cumprod
+
+    class Oracle(torch.nn.Module):
+        def forward(self, x, t, is_source):
+            ab = alphas[t[0].long()]
+            eps = (x[:, 1:] - ab.sqrt() * x0) / (1 - ab).sqrt()
+            return torch.cat([torch.zeros_like(x[:, :1]), eps], 1)
+
+    model.unet = Oracle()
+    out = model.sample(src, tgt, steps=5, generator=torch.Generator().manual_seed(0))
+    assert (psnr(out, gt) > 40).all()

@@ -17,6 +17,7 @@ Batch format (``dict`` or ``TensorDict``): ``rgb`` (or ``pixels``) ``[B, V, 3, H
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 
 import torch
@@ -58,7 +59,8 @@ class MultiViewDiffusion(nn.Module):
     """Conditional multi-view latent diffusion model (see the module docstring).
 
     Args:
-        latent: image codec (default ``PixelLatent(32)``).
+        latent: image codec (default ``PixelLatent(32)``); frozen here (fit a ``TinyAutoencoder`` first with
+            ``train_autoencoder``).
         unet: ``MultiViewUNetConfig`` (its ``in_channels`` is set to the codec's channels).
         image_size: ``(H, W)`` the images (and depth, with rescaled intrinsics) are resized to before conditioning
             and encoding; ``None`` keeps the input size. Generated views come out at this size.
@@ -85,9 +87,9 @@ class MultiViewDiffusion(nn.Module):
         super().__init__()
         if not 1 <= min_sources <= max_sources:
             raise ValueError(f"need 1 <= min_sources <= max_sources, got {min_sources}, {max_sources}")
-        self.latent = latent if latent is not None else PixelLatent(32)
-        cfg = unet or MultiViewUNetConfig()
-        cfg.in_channels = cfg.out_channels = self.latent.latent_channels
+        self.latent = (latent if latent is not None else PixelLatent(32)).requires_grad_(False)
+        channels = self.latent.latent_channels
+        cfg = dataclasses.replace(unet or MultiViewUNetConfig(), in_channels=channels, out_channels=channels)
         self.unet = MultiViewUNet(cfg)
         self.conditioner = GeometryConditioner(
             self.latent.latent_channels, conditioner_hidden, use_plucker, use_warp, depth_scale
@@ -130,8 +132,10 @@ class MultiViewDiffusion(nn.Module):
         ).unflatten(0, rgb.shape[:2])
 
     def encode_latents(self, rgb: torch.Tensor) -> torch.Tensor:
-        """``[B, V, 3, H, W]`` -> ``[B, V, C, h, w]``."""
-        return self.latent.encode(rgb.flatten(0, 1)).unflatten(0, rgb.shape[:2])
+        """``[B, V, 3, H, W]`` -> ``[B, V, C, h, w]``; the codec is frozen (no gradients: a trainable encoder
+        could collapse the latents and make denoising trivial). Train a ``TinyAutoencoder`` beforehand."""
+        with torch.no_grad():
+            return self.latent.encode(rgb.flatten(0, 1)).unflatten(0, rgb.shape[:2])
 
     def condition(self, src: dict, tgt_k: torch.Tensor, tgt_t: torch.Tensor, latent_hw) -> torch.Tensor:
         """Conditioning ``[B, N + M, C, h, w]`` for N prepared source views and M target cameras."""
