@@ -21,18 +21,19 @@ import functools
 import json
 import logging
 import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
 
 from agents.training.config import EvalConfig
 
-__all__ = ["Evaluator", "evaluate_policy", "summarize_runs", "save_video", "make_shifted_env"]
+__all__ = ["Evaluator", "evaluate_policy", "make_shifted_env", "save_video", "summarize_runs"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +51,17 @@ def make_shifted_env(env_factory: Callable[[], EnvBase], azimuth_deg: float) -> 
                              "camera-shift evaluation needs an env built by envs.make_env")
     env.set_camera_shift(azimuth_deg=azimuth_deg)
     return env
+
+
+def _with_init_tracker(env: EnvBase) -> EnvBase:
+    """Add ``is_init`` (TorchRL's ``InitTracker``) unless the env has it: receding-horizon policies read it to
+    restart their observation history and action queue at each episode start."""
+    if "is_init" in env.observation_spec.keys(True, True):
+        return env
+    if isinstance(env, TransformedEnv):
+        env.append_transform(InitTracker())
+        return env
+    return TransformedEnv(env, InitTracker())
 
 
 def save_video(frames: np.ndarray | torch.Tensor, path: str | Path, fps: int = 20) -> Path:
@@ -78,7 +90,8 @@ class Evaluator:
         cfg: the ``EvalConfig``.
         out_dir: where per-evaluation JSON files and GIFs go (nothing is written when None).
         policy_factory: turns the trained model into a policy the ``Collector`` can run (e.g. the receding-
-            horizon wrapper); identity when None. The policy's ``reset()`` (if any) is called before each wave.
+            horizon wrapper); identity when None. The policy's ``reset()`` (if any) is called before each wave,
+            and the envs carry ``is_init`` (an ``InitTracker`` is appended when missing).
         device: device of the policy (the envs stay on their own device).
     """
 
@@ -104,6 +117,7 @@ class Evaluator:
                 self._env = ParallelEnv(n, self.env_factory, mp_start_method="spawn")
             else:
                 self._env = SerialEnv(n, self.env_factory)
+            self._env = _with_init_tracker(self._env)
         return self._env
 
     def close(self) -> None:
@@ -111,7 +125,7 @@ class Evaluator:
             self._env.close()
         self._env = None
 
-    def __enter__(self) -> "Evaluator":
+    def __enter__(self) -> Evaluator:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -293,7 +307,7 @@ def results_table(result: Mapping[str, Any]) -> str:
     header = [*keys, "seeds", f"final {result['metric']} (%)", f"mean of best {k} (%)", "per-seed final (%)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for g in groups:
-        pct = lambda x: f"{100 * x:.1f}"  # noqa: E731
+        pct = lambda x: f"{100 * x:.1f}"
         lines.append("| " + " | ".join([
             *(str(g[c]) for c in keys), str(len(g["seeds"])),
             f"{pct(g['final_mean'])} ± {pct(g['final_std'])}", f"{pct(g['best_k_mean'])} ± {pct(g['best_k_std'])}",

@@ -20,10 +20,11 @@ import random
 import shlex
 import subprocess
 import sys
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
-__all__ = ["load_sweep", "expand_sweep", "run_commands", "main"]
+__all__ = ["expand_sweep", "load_sweep", "main", "run_commands"]
 
 _DISTRIBUTIONS = ("uniform", "int_uniform", "log_uniform_values", "q_uniform", "categorical")
 

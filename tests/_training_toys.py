@@ -7,10 +7,13 @@ used by the kill -9 / resume subprocess test::
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from tensordict import TensorDict
@@ -19,8 +22,8 @@ from torchrl.objectives import LossModule
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.training import ExperimentConfig, StepSeededBatches, TrainConfig, Trainer, WandbConfig  # noqa: E402
-from agents.training.config import parse_config  # noqa: E402
+from agents.training import ExperimentConfig, StepSeededBatches, TrainConfig, Trainer, WandbConfig
+from agents.training.config import parse_config
 
 IN_DIM, OUT_DIM = 4, 2
 TRUE_W = torch.arange(IN_DIM * OUT_DIM, dtype=torch.float32).reshape(OUT_DIM, IN_DIM) / 8.0

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
 from safetensors.torch import load_file
 
-from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
 from agents.training import CheckpointMismatchError, Trainer, load_weights, read_checkpoint_meta
 
 torch.set_num_threads(1)

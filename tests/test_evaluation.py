@@ -83,7 +83,7 @@ def test_missing_success_key_is_a_clear_error():
     from torchrl.envs import TransformedEnv
     from torchrl.envs.transforms import ExcludeTransform
 
-    factory = lambda: TransformedEnv(_factory(pixels=False)(), ExcludeTransform("success"))  # noqa: E731
+    factory = lambda: TransformedEnv(_factory(pixels=False)(), ExcludeTransform("success"))
     with pytest.raises(KeyError, match="success"):
         evaluate_policy(_policy(0.0), factory, EvalConfig(episodes=1, max_steps=2, save_video=False))
 
@@ -116,6 +116,7 @@ def test_summarize_runs_final_and_best_k_across_seeds(tmp_path):
 
 def test_trainer_and_evaluator_together(tmp_path):
     from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
+
     from agents.training import Trainer
 
     model = ToyModel()
@@ -128,3 +129,22 @@ def test_trainer_and_evaluator_together(tmp_path):
     (tmp_path / "r" / "config.json").write_text(json.dumps({"agent": "toy", "task": TASK, "train": {"seed": 0}}))
     res = summarize_runs([tmp_path / "r"], best_k=5)
     assert res["runs"][0]["num_evals"] == 2 and 0.0 <= res["groups"][0]["final_mean"] <= 1.0
+
+
+def test_receding_horizon_policy_runs_in_the_evaluator(tmp_path):
+    """The project's RecedingHorizonPolicy (needs is_init, which the Evaluator adds) with a fake predictor."""
+    from agents.receding_horizon import RecedingHorizonPolicy
+
+    calls = []
+
+    def predictor(obs):  # {key: [M, To, 4]} -> [M, Tp=4, 4]
+        calls.append(obs["agent_pos"].shape)
+        return torch.zeros(obs["agent_pos"].shape[0], 4, 4)
+
+    policy = RecedingHorizonPolicy(predictor, ["agent_pos"], n_obs_steps=2, n_action_steps=3)
+    res = evaluate_policy(torch.nn.Identity(), _factory(pixels=False),
+                          EvalConfig(episodes=2, n_envs=2, max_steps=6, save_video=False),
+                          policy_factory=lambda m: policy)
+    assert res["episodes"] == 2 and all(e["length"] == 6 for e in res["per_episode"])
+    # plans at steps 0 and 3 (Ta=3) for both copies at once, plus the Collector's one-off spec probe
+    assert 2 <= len(calls) <= 3 and calls[-1] == (2, 2, 4)  # [n_envs, To, agent_pos]

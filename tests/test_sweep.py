@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
-from sweep import expand_sweep, load_sweep, main, to_args  # noqa: E402
+from sweep import expand_sweep, load_sweep, main, to_args
 
 EXAMPLE = ROOT / "recipes" / "sweeps" / "example_sweep.yaml"
 

@@ -6,8 +6,8 @@ import json
 
 import pytest
 import torch
-
 from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
+
 from agents.training import NonFiniteLossError, Trainer
 
 torch.set_num_threads(1)
@@ -142,3 +142,43 @@ def test_wandb_offline_writes_inside_run_dir(tmp_path, monkeypatch):
     logger.close()
     assert list((tmp_path / "w" / "wandb").glob("offline-run-*"))
     assert _records(tmp_path / "w" / "metrics.jsonl")[0]["train/loss"] == 0.5
+
+
+def test_trainer_with_the_project_dp3_loss_resumes_bitwise(tmp_path):
+    """The real DP3 policy + DiffusionLoss (tiny sizes) through Trainer, checkpoint and resume."""
+    from tensordict import TensorDict
+
+    from agents.dp3 import DP3Config, make_dp3_agent
+    from agents.training import StepSeededBatches
+
+    cfg_dp3 = DP3Config.quick(down_dims=(16, 32), pc_hidden_dims=(16, 32), pc_out_dim=16, state_hidden_dims=(16,),
+                              diffusion_step_embed_dim=16, n_groups=4)
+
+    def build():
+        torch.manual_seed(0)
+        policy, loss = make_dp3_agent(cfg_dp3, {"point_cloud": (32, 3), "agent_pos": (4,)}, action_dim=4)
+        return policy, loss
+
+    def sample(g):
+        return TensorDict({("obs", "point_cloud"): torch.rand(4, 2, 32, 3, generator=g),
+                           ("obs", "agent_pos"): torch.rand(4, 2, 4, generator=g),
+                           "action": torch.rand(4, 4, 4, generator=g) * 2 - 1,
+                           "action_is_pad": torch.zeros(4, 4, dtype=torch.bool)}, batch_size=[4])
+
+    def trainer(name, **kw):
+        policy, loss = build()
+        cfg = small_train_config(steps=6, warmup_steps=1, checkpoint_every=3, lr=1e-3, **kw)
+        return Trainer(policy, loss, StepSeededBatches(sample, seed=0), cfg, tmp_path / name, agent="dp3")
+
+    full = trainer("full")
+    out = full.fit()
+    assert out["step"] == 6 and "train/loss_diffusion" in out
+    part = trainer("part")
+    for _ in range(4):  # crash after step 4; last checkpoint at 3
+        part.train_step(part._next_batch())
+        if part.step == 3:
+            part.save_checkpoint()
+    resumed = trainer("part", resume=True)
+    resumed.fit()
+    for p, q in zip(full.ema_model.state_dict().values(), resumed.ema_model.state_dict().values()):
+        assert torch.equal(p, q)

@@ -22,7 +22,8 @@ wraps any ``sample(generator) -> TensorDict`` function that draws all its random
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 import torch

@@ -23,8 +23,9 @@ import random
 import re
 import shutil
 import time
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,9 +37,9 @@ __all__ = [
     "CheckpointManager",
     "CheckpointMismatchError",
     "capture_rng_state",
-    "restore_rng_state",
-    "read_checkpoint_meta",
     "load_weights",
+    "read_checkpoint_meta",
+    "restore_rng_state",
 ]
 
 _STEP_DIR = re.compile(r"^step_(\d{8,})$")

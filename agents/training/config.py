@@ -21,22 +21,23 @@ import dataclasses
 import hashlib
 import json
 import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Literal, Mapping, Sequence, TypeVar
+from typing import Any, Literal, TypeVar
 
 __all__ = [
-    "TrainConfig",
-    "WandbConfig",
     "EvalConfig",
     "ExperimentConfig",
-    "parse_config",
-    "config_to_dict",
-    "config_from_dict",
-    "save_config",
-    "load_config",
+    "TrainConfig",
+    "WandbConfig",
     "config_fingerprint",
+    "config_from_dict",
+    "config_to_dict",
     "fingerprint_items",
+    "load_config",
+    "parse_config",
+    "save_config",
 ]
 
 C = TypeVar("C")

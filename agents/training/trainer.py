@@ -24,8 +24,9 @@ import math
 import random
 import time
 import warnings
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,7 +37,7 @@ from agents.training.config import TrainConfig, save_config
 from agents.training.ema import EMA
 from agents.training.logger import RunLogger
 
-__all__ = ["Trainer", "NonFiniteLossError", "seed_everything", "resolve_device"]
+__all__ = ["NonFiniteLossError", "Trainer", "resolve_device", "seed_everything"]
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +171,7 @@ class Trainer:
         self._window_start = (self.step, time.perf_counter())
         try:
             while self.step < self.total_steps:
-                losses = self.train_step(self._next_batch())
+                self.train_step(self._next_batch())
                 bar.update(1)
                 final = self.step == self.total_steps
                 if self.step % self.cfg.log_every == 0 or final:
