@@ -187,6 +187,7 @@ def test_tiny_autoencoder_trains_and_vae_path_errors(tmp_path):
     cfg = MultiViewUNetConfig(channels=(16, 32), attention_levels=(False, True), groups=4)
     model = MultiViewDiffusion(ae, cfg, conditioner_hidden=8)
     batch = synthetic_multiview_batch(batch_size=2, num_views=2, height=16, width=16, seed=1)
+    ae.zero_grad(set_to_none=True)  # drop the autoencoder's own training gradients
     model.loss(batch)["loss_mv_diffusion"].backward()
     assert all(p.grad is None for p in ae.parameters())
     assert model.unet.conv_in.weight.grad is not None
