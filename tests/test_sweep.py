@@ -87,6 +87,7 @@ def test_dry_run_prints_and_runner_passes_overrides(tmp_path, capsys):
     assert all(a[-2:] == ["--wandb.mode", "disabled"] for a in argvs)
 
 
+@pytest.mark.slow
 def test_sweep_overrides_reach_a_real_recipe_cli(tmp_path):
     """The emitted flags parse with parse_config (the toy recipe trains 3 steps per run)."""
     sweep = _write(tmp_path, "parameters:\n  train.lr: {values: [0.01, 0.02]}\n  train.steps: {value: 3}\n"
