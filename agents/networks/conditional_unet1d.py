@@ -44,22 +44,44 @@ def trimmed_taps(weight: torch.Tensor, length: int) -> tuple[torch.Tensor, int]:
 SHORT_LENGTH = 8
 
 
+def im2col_conv1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int = 1,
+                  padding: int = 0) -> torch.Tensor:
+    """``F.conv1d(x, weight, bias, stride, padding)`` as one matrix product over the ``[B * L_out, C_in * k]``
+    patches (im2col). x ``[B, C_in, L]``, weight ``[C_out, C_in, k]``."""
+    b, c, _ = x.shape
+    k = weight.shape[-1]
+    if k == 1 and stride == 1 and padding == 0:
+        cols, length = x.transpose(1, 2), x.shape[-1]
+    else:
+        patches = F.pad(x, (padding, padding)).unfold(2, k, stride)  # [B, C_in, L_out, k]
+        length = patches.shape[2]
+        cols = patches.transpose(1, 2)
+    y = F.linear(cols.reshape(b * length, c * k), weight.reshape(weight.shape[0], c * k), bias)
+    return y.view(b, length, -1).transpose(1, 2)
+
+
 def short_conv1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, used: int) -> torch.Tensor:
     """Stride-1 'same' conv of ``x [B, C_in, L]`` with an (already trimmed) kernel of ``2 * used + 1`` taps.
 
     Taps further than ``L - 1`` from the centre multiply zero padding at every output position, so a kernel
-    trimmed by :func:`trimmed_taps` gives exactly ``F.conv1d(x, full_weight, bias, padding=k // 2)``. It runs as
-    one matrix product over the ``[B * L, C_in * taps]`` patches (im2col).
+    trimmed by :func:`trimmed_taps` gives exactly ``F.conv1d(x, full_weight, bias, padding=k // 2)``.
     """
-    b, c, length = x.shape
-    taps = weight.shape[-1]
-    if used == 0:
-        cols = x.transpose(1, 2).reshape(b * length, c)
-    else:
-        cols = F.pad(x, (used, used)).unfold(2, taps, 1).transpose(1, 2).reshape(b * length, c * taps)
-    w = weight.reshape(weight.shape[0], c * taps)
-    y = F.linear(cols, w, bias)
-    return y.view(b, length, -1).transpose(1, 2)
+    return im2col_conv1d(x, weight, bias, 1, used)
+
+
+class ShortConv1d(nn.Conv1d):
+    """Conv1d running as :func:`im2col_conv1d` on short inputs (same parameters and state_dict); used for the
+    strided down-sampling and 1x1 residual convs."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1, padding: int = 0,
+                 fast: bool = True):
+        super().__init__(in_channels, out_channels, kernel_size, stride=stride, padding=padding)
+        self.fast = fast
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if self.fast and x.shape[-1] <= SHORT_LENGTH:
+            return im2col_conv1d(x, self.weight, self.bias, self.stride[0], self.padding[0])
+        return super().forward(x)
 
 
 def short_conv_transpose1d(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, stride: int,
@@ -151,7 +173,7 @@ class ConditionalResidualBlock1D(nn.Module):
         self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups, fast)
         self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups, fast)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
-        self.residual = nn.Conv1d(c_in, c_out, 1) if c_in != c_out else nn.Identity()
+        self.residual = ShortConv1d(c_in, c_out, 1, fast=fast) if c_in != c_out else nn.Identity()
         self.c_out = c_out
 
     def forward(self, x: torch.Tensor, cond: torch.Tensor, film: torch.Tensor | None = None) -> torch.Tensor:
@@ -216,7 +238,7 @@ class ConditionalUnet1D(nn.Module):
             self.down_modules.append(nn.ModuleList([
                 ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g, f),
                 ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f) if blocks_per_level == 2 else None,
-                nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) if not last else nn.Identity(),
+                ShortConv1d(c_out, c_out, 3, stride=2, padding=1, fast=f) if not last else nn.Identity(),
             ]))
         mid = down_dims[-1]
         self.mid_modules = nn.ModuleList([
@@ -230,7 +252,7 @@ class ConditionalUnet1D(nn.Module):
                 ShortConvTranspose1d(c_in, c_in, 4, stride=2, padding=1, fast=f),
             ]))
         start = down_dims[0]
-        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f), nn.Conv1d(start, input_dim, 1))
+        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f), ShortConv1d(start, input_dim, 1, fast=f))
 
     @contextlib.contextmanager
     def reuse_kernels(self):
