@@ -99,3 +99,34 @@ def test_paper_defaults():
         4,
         2,
     )
+
+
+def test_reuse_kernels_memo_matches_and_invalidates_after_update():
+    from agents.networks.moe_transformer import FlatConditionMoENet
+
+    net = _net()
+    x, _, obs, lang = _inputs()
+    ts = [torch.full((3,), v) for v in (90, 50, 10)]
+    plain = [net(x, t, obs, lang) for t in ts]
+    with torch.no_grad(), net.reuse_kernels():
+        memo = [net(x, t, obs, lang) for t in ts]
+    assert sorted(net._memo.table) == [10, 50, 90]
+    for a, b in zip(plain, memo):
+        torch.testing.assert_close(a, b)
+    # an optimiser step changes the routers: the memo must not be reused
+    key = net._memo_key
+    opt = torch.optim.SGD(net.parameters(), lr=10.0)
+    net(x, ts[0], obs, lang).square().mean().backward()
+    opt.step()
+    fresh = net(x, ts[0], obs, lang)
+    with torch.no_grad(), net.reuse_kernels():
+        torch.testing.assert_close(net(x, ts[0], obs, lang), fresh.detach())
+    assert net._memo_key != key and sorted(net._memo.table) == [90]
+    # flat-condition adapter for DiffusionPolicy: same output as the token interface
+    flat = FlatConditionMoENet(net, n_obs_steps=2, tokens_per_step=3)
+    cond = torch.cat([obs.reshape(3, -1), lang.reshape(3, -1)], -1)
+    torch.testing.assert_close(flat(x, ts[1], cond), net(x, ts[1], obs.view(3, 2, 3, 32), lang))
+    with pytest.raises(ValueError):
+        flat.check_horizon(11)
+    with pytest.raises(ValueError):
+        flat(x, ts[1], cond[:, 1:])

@@ -165,6 +165,9 @@ class MoETransformerNoiseNet(nn.Module):
         self.norm_out = nn.RMSNorm(w)
         self.head = nn.Linear(w, cfg.action_dim)
         self._routing_cache: RoutingCache | None = None
+        self._memo_depth = 0  # > 0 inside reuse_kernels()
+        self._memo = RoutingCache({})
+        self._memo_key: tuple | None = None
         self.last_aux: dict = {}
 
     def noise_embedding(self, timesteps: torch.Tensor) -> torch.Tensor:
@@ -192,6 +195,39 @@ class MoETransformerNoiseNet(nn.Module):
             yield self._routing_cache
         finally:
             self._routing_cache = previous
+
+    def check_horizon(self, horizon: int) -> None:
+        """``DiffusionPolicy`` hook: the chunk length must fit the learned action positions."""
+        if horizon > self.config.horizon:
+            raise ValueError(
+                f"horizon {horizon} exceeds the network's action positions ({self.config.horizon})"
+            )
+
+    @contextlib.contextmanager
+    def reuse_kernels(self):
+        """Hook used by ``agents.diffusion_policy.DiffusionPolicy.sample``: inside, the routing of each timestep
+        is computed once and memoised, and the memo is kept across calls (chunks) for as long as the time-MLP and
+        router weights are unchanged (checked through their in-place version counters, which optimiser steps
+        bump)."""
+        self._memo_depth += 1
+        try:
+            yield self
+        finally:
+            self._memo_depth -= 1
+
+    def _routing_params(self):
+        yield from self.time_mlp.parameters()
+        for block in self.blocks:
+            yield from block.moe.router.parameters()
+
+    def _memoised_routing(self, t: torch.Tensor) -> RoutingCache:
+        key = tuple((p.data_ptr(), p._version) for p in self._routing_params())
+        if key != self._memo_key:
+            self._memo, self._memo_key = RoutingCache({}), key
+        missing = sorted({int(v) for v in t.tolist()} - set(self._memo.table))
+        if missing:
+            self._memo.table.update(self.precompute_routing(missing).table)
+        return self._memo
 
     def _context(self, obs_tokens: torch.Tensor, lang_tokens: torch.Tensor | None) -> torch.Tensor:
         if obs_tokens.dim() == 4:
@@ -235,6 +271,8 @@ class MoETransformerNoiseNet(nn.Module):
         if cfg.causal:
             mask = torch.ones(tp + 1, tp + 1, dtype=torch.bool, device=x.device).triu(1)  # True = blocked
         routing = routing if routing is not None else self._routing_cache
+        if routing is None and self._memo_depth > 0 and not torch.is_grad_enabled():
+            routing = self._memoised_routing(t)
         routes = routing.lookup(t) if routing is not None else None
         balance = x.new_zeros(())
         used = []
@@ -249,3 +287,41 @@ class MoETransformerNoiseNet(nn.Module):
         out = self.head(self.norm_out(x[:, 1:]))
         self.last_aux = {"moe_balance": balance, "expert_indices": torch.stack(used)}
         return (out, self.last_aux) if return_aux else out
+
+
+class FlatConditionMoENet(nn.Module):
+    """Adapter for ``agents.diffusion_policy.DiffusionPolicy``'s ``noise_net(sample, timestep, cond [B, F])``.
+
+    ``cond`` is the concatenation of the flattened observation tokens ``[B, To * K * obs_dim]`` and (when
+    ``lang_dim > 0``) the language embedding ``[B, lang_dim]``; it is split back into ``[B, To, K, obs_dim]`` and
+    ``[B, 1, lang_dim]`` for ``MoETransformerNoiseNet``. ``reuse_kernels``/``check_horizon`` are forwarded; the
+    last balance term is ``self.net.last_aux["moe_balance"]``.
+    """
+
+    def __init__(
+        self, net: MoETransformerNoiseNet, n_obs_steps: int, tokens_per_step: int, with_lang: bool = True
+    ):
+        super().__init__()
+        self.net, self.n_obs_steps, self.tokens_per_step, self.with_lang = (
+            net,
+            n_obs_steps,
+            tokens_per_step,
+            with_lang,
+        )
+        cfg = net.config
+        self.cond_dim = n_obs_steps * tokens_per_step * cfg.obs_dim + (cfg.lang_dim if with_lang else 0)
+
+    def check_horizon(self, horizon: int) -> None:
+        self.net.check_horizon(horizon)
+
+    def reuse_kernels(self):
+        return self.net.reuse_kernels()
+
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        if cond.shape[-1] != self.cond_dim:
+            raise ValueError(f"cond must be [B, {self.cond_dim}], got {tuple(cond.shape)}")
+        cfg = self.net.config
+        n_obs = self.n_obs_steps * self.tokens_per_step * cfg.obs_dim
+        obs = cond[:, :n_obs].reshape(cond.shape[0], self.n_obs_steps, self.tokens_per_step, cfg.obs_dim)
+        lang = cond[:, n_obs:].unsqueeze(1) if self.with_lang else None
+        return self.net(sample, timestep, obs, lang)
