@@ -85,9 +85,14 @@ class DiffusionPolicy(nn.Module):
         """Fit action and observation normalisers from flat demonstration data ``{key: [T, ...]}``.
 
         ``data`` may be a TensorDict (e.g. ``replay_buffer[:]``) or a dict; it needs ``action`` and every obs key
-        the encoder normalises.
+        the encoder normalises. Rows flagged ``is_terminal_obs`` (the final observation of an episode, stored with
+        a zero action) count for the observations but not for the actions.
         """
-        self.action_normalizer.fit(data)
+        actions = data[self.action_key]
+        terminal = data["is_terminal_obs"] if "is_terminal_obs" in data.keys() else None
+        if terminal is not None:
+            actions = actions[~torch.as_tensor(terminal).reshape(actions.shape[0], -1).any(-1)]
+        self.action_normalizer.fit({self.action_key: actions})
         self.obs_encoder.normalizer.fit(data)
         return self
 

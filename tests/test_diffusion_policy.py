@@ -74,8 +74,12 @@ def test_ddim_recovers_target_with_perfect_predictor(prediction_type, steps):
 def test_predict_action_shape_denormalised_and_deterministic():
     torch.manual_seed(0)
     policy, _ = make_dp3_agent(DP3Config.quick(down_dims=(16, 32, 64), blocks_per_level=1), SHAPES, 3)
-    demos = {"action": torch.rand(100, 3) * 10 + 50, "agent_pos": torch.randn(100, 5)}
+    demos = {"action": torch.rand(100, 3) * 10 + 50, "agent_pos": torch.randn(100, 5),
+             "is_terminal_obs": torch.zeros(100, 1, dtype=torch.bool)}
+    demos["action"][-1] = 0.0  # a terminal-observation row: its zero action must not widen the action range
+    demos["is_terminal_obs"][-1] = True
     policy.fit_normalizers(demos)
+    assert torch.allclose(policy.unnormalize_action(-torch.ones(3)), demos["action"][:-1].amin(0), atol=1e-4)
     td = _batch(2)
     a1 = policy.predict_action(td, generator=torch.Generator().manual_seed(3))
     a2 = policy.predict_action(td, generator=torch.Generator().manual_seed(3))
