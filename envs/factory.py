@@ -1,19 +1,22 @@
 """``make_env``: one call from a task name to a TorchRL env with RGB, depth, point cloud and camera matrices.
 
-Pipeline: ``MujocoTaskEnv`` (simulator + renderer) -> ``DepthToPointCloud`` (all views fused, world frame) ->
-``CropPointCloud`` (task workspace box) -> ``FarthestPointSample`` (N points) -> drop keys not asked for.
+Pipeline (all inside ``MujocoTaskEnv``'s step, for speed): simulator step -> one-pass RGB-D render of each view ->
+``FusedPointCloud`` (valid pixels back-projected with cached rays, fused over views in the world frame, cropped to the
+task workspace box, FPS to N) -> only the keys asked for. The result is bit-identical to composing the public
+``DepthToPointCloud`` -> ``CropPointCloud`` -> ``FarthestPointSample`` transforms on the base env (tested), which
+remain the composable API for other tensordicts.
 """
 
 from __future__ import annotations
 
 import torch
 from torchrl.envs import EnvBase
-from torchrl.envs.transforms import Compose, ExcludeTransform, TransformedEnv
+from torchrl.envs.transforms import TransformedEnv
 
 from envs.cameras import as_camera_specs
 from envs.mujoco_task_env import RENDER_KEYS, MujocoSim, MujocoTaskEnv
 from envs.tasks import get_task
-from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample
+from envs.transforms import FusedPointCloud
 
 ALL_OBSERVATIONS = ("agent_pos", "pixels", "depth", "point_cloud", "intrinsics", "extrinsics")
 
@@ -56,12 +59,9 @@ def make_env(
         raise ValueError(f"unknown observation keys {bad}; valid: {list(ALL_OBSERVATIONS)}")
     if "point_cloud" in observations and int(num_points) <= 0:
         raise ValueError(f"num_points must be positive, got {num_points}")
-    want_pc = "point_cloud" in observations
-    base_keys = [k for k in observations if k != "point_cloud"]
-    if want_pc:
-        base_keys += [k for k in ("depth", "intrinsics", "extrinsics") if k not in base_keys]
-        if point_cloud_rgb and "pixels" not in base_keys:
-            base_keys.append("pixels")
+    point_cloud = None
+    if "point_cloud" in observations:
+        point_cloud = FusedPointCloud(num_points, *spec.workspace_box, rgb=point_cloud_rgb, backend=fps_backend)
     sim = _make_sim(spec, seed, max_episode_steps)
     try:
         base = MujocoTaskEnv(
@@ -69,27 +69,16 @@ def make_env(
             sim,
             as_camera_specs(cameras, spec.default_camera),
             image_size=image_size,
-            observations=tuple(base_keys),
+            observations=observations,
             seed=seed,
             max_episode_steps=max_episode_steps,
             device=device,
+            point_cloud=point_cloud,
         )
     except Exception:
         sim.close()
         raise
-    transforms = []
-    if want_pc:
-        lo, hi = spec.workspace_box
-        transforms += [
-            DepthToPointCloud(rgb=point_cloud_rgb),
-            CropPointCloud(lo, hi),
-            FarthestPointSample(num_points, backend=fps_backend),
-        ]
-    extra = [k for k in base_keys if k not in observations]
-    if extra:
-        transforms.append(ExcludeTransform(*extra))
-    env = TransformedEnv(base, Compose(*transforms)) if transforms else TransformedEnv(base)
-    return env
+    return TransformedEnv(base)  # a TransformedEnv, so callers can append transforms and reach env.base_env
 
 
 def _make_sim(spec, seed, max_episode_steps) -> MujocoSim:

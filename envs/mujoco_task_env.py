@@ -3,8 +3,9 @@
 ``MujocoTaskEnv`` is an ``EnvBase`` (batch size ``()``) that writes, per step (see docs/CONVENTIONS.md):
 ``agent_pos`` ``[S]``, ``pixels`` ``[H, W, 3]`` / ``[V, H, W, 3]`` uint8, ``depth`` ``[H, W]`` / ``[V, H, W]``
 float32 metres (0 = invalid), ``intrinsics`` ``[3, 3]`` / ``[V, 3, 3]``, ``extrinsics`` ``[4, 4]`` / ``[V, 4, 4]``
-(camera-to-world, OpenCV), ``success`` bool ``[1]``, ``reward`` ``[1]``, ``done``/``terminated``/``truncated``.
-Point clouds are added by the transforms in ``envs/transforms`` (``make_env`` composes them).
+(camera-to-world, OpenCV), ``success`` bool ``[1]``, ``reward`` ``[1]``, ``done``/``terminated``/``truncated``,
+and, when built with a ``FusedPointCloud``, ``point_cloud`` ``[N, C]`` (computed in the step itself: the fast path
+``make_env`` uses; values identical to the ``envs/transforms`` chain). Only the keys asked for are written.
 
 Suite specifics (how to reset, step, read proprioception and success) live in a ``MujocoSim`` subclass
 (``envs/adroit.py``, ``envs/metaworld.py``). Experts read privileged state through ``env.sim``
@@ -29,6 +30,7 @@ from torchrl.envs import EnvBase
 from envs.cameras import CameraSpec, default_free_pose, resolve_pose
 from envs.mujoco_renderer import MujocoRGBDRenderer
 from envs.tasks import TaskSpec
+from envs.transforms.fused import FusedPointCloud
 
 RENDER_KEYS = ("pixels", "depth", "intrinsics", "extrinsics")
 
@@ -82,6 +84,8 @@ class MujocoTaskEnv(EnvBase):
         seed: generator seed for episode seeds (``None`` = random).
         max_episode_steps: truncation length (``None`` = the task's default).
         device: where the output tensors live.
+        point_cloud: a ``FusedPointCloud`` to write ``point_cloud`` (then ``"point_cloud"`` may be asked for in
+            ``observations``; it is computed on ``device``, so ``fps_backend="auto"`` picks torch FPS on CUDA).
     """
 
     def __init__(
@@ -94,11 +98,12 @@ class MujocoTaskEnv(EnvBase):
         seed: int | None = None,
         max_episode_steps: int | None = None,
         device="cpu",
+        point_cloud: FusedPointCloud | None = None,
     ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
         if len(image_size) != 2 or min(image_size) <= 0:
             raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
-        valid = ("agent_pos",) + RENDER_KEYS
+        valid = ("agent_pos",) + RENDER_KEYS + (("point_cloud",) if point_cloud is not None else ())
         bad = [k for k in observations if k not in valid]
         if bad:
             raise ValueError(f"unknown observation keys {bad}; the base env writes {list(valid)}")
@@ -110,7 +115,9 @@ class MujocoTaskEnv(EnvBase):
         self.max_episode_steps = int(max_episode_steps or task.max_episode_steps)
         if self.max_episode_steps <= 0:
             raise ValueError(f"max_episode_steps must be positive, got {max_episode_steps}")
-        self._renders = any(k in RENDER_KEYS for k in self.obs_keys)
+        self.point_cloud = point_cloud if "point_cloud" in self.obs_keys else None
+        self._renders = any(k in RENDER_KEYS for k in self.obs_keys) or self.point_cloud is not None
+        self._cpu = self.device is None or self.device == torch.device("cpu")
         self.renderer = MujocoRGBDRenderer(sim.model, *self.image_size) if self._renders else None
         self._cam_ids = [self._camera_id(spec) for spec in cameras]
         self._cameras = list(cameras)
@@ -213,6 +220,10 @@ class MujocoTaskEnv(EnvBase):
             obs["intrinsics"] = Unbounded(shape=self._stack((3, 3)), dtype=torch.float32, device=self.device)
         if "extrinsics" in self.obs_keys:
             obs["extrinsics"] = Unbounded(shape=self._stack((4, 4)), dtype=torch.float32, device=self.device)
+        if self.point_cloud is not None:
+            obs["point_cloud"] = Unbounded(
+                shape=(self.point_cloud.num_points, self.point_cloud.channels), dtype=torch.float32, device=self.device
+            )
         self.observation_spec = Composite(obs, shape=())
         self.action_spec = Bounded(-1.0, 1.0, shape=(task.action_dim,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
@@ -238,21 +249,27 @@ class MujocoTaskEnv(EnvBase):
             poses.append(pose)
 
         def stack(arrays):
-            return torch.from_numpy(arrays[0] if len(arrays) == 1 else np.stack(arrays))
+            t = torch.from_numpy(arrays[0] if len(arrays) == 1 else np.stack(arrays))
+            return t if self._cpu else t.to(self.device)  # on device here so the point cloud is built there
 
-        if "pixels" in self.obs_keys:
-            out["pixels"] = stack(rgbs)
-        if "depth" in self.obs_keys:
-            out["depth"] = stack(depths)
-        if "intrinsics" in self.obs_keys:
-            out["intrinsics"] = stack(ks)
-        if "extrinsics" in self.obs_keys:
-            out["extrinsics"] = stack([np.asarray(p, dtype=np.float32) for p in poses])
+        views = {
+            "pixels": stack(rgbs),
+            "depth": stack(depths),
+            "intrinsics": stack(ks),
+            "extrinsics": stack([np.asarray(p, dtype=np.float32) for p in poses]),
+        }
+        if self.point_cloud is not None:
+            out["point_cloud"] = self.point_cloud(
+                views["depth"], views["intrinsics"], views["extrinsics"], views["pixels"] if self.point_cloud.rgb else None
+            )
+        for key in RENDER_KEYS:
+            if key in self.obs_keys:
+                out[key] = views[key]
         return out
 
     def _to_td(self, entries: dict[str, torch.Tensor]) -> TensorDict:
         td = TensorDict(entries, batch_size=())
-        return td if self.device is None or self.device == torch.device("cpu") else td.to(self.device)
+        return td if self._cpu else td.to(self.device)
 
     # ------------------------------------------------------------------ EnvBase API
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

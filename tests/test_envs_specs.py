@@ -138,3 +138,32 @@ def test_observation_subsets_and_truncation():
     assert not ({"pixels", "depth", "intrinsics", "extrinsics"} & set(td.keys()))
     check_env_specs(env)
     env.close()
+
+
+@pytest.mark.parametrize(
+    "name,cams", [("adroit/pen", None), ("adroit/door", ["fixed", "vil_camera"]), ("metaworld/reach-v3", None)]
+)
+def test_fused_point_cloud_equals_transform_chain(name, cams):
+    """make_env's fused in-step point cloud is bit-identical to the public Transform chain on the same frames."""
+    from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample
+
+    env = make_env(name, cameras=cams, image_size=(40, 48), num_points=N, seed=3)
+    keys = ("pixels", "depth", "intrinsics", "extrinsics")
+    ref = make_env(name, cameras=cams, image_size=(40, 48), observations=keys, seed=3)
+    chain = [DepthToPointCloud(), CropPointCloud(*env.task.workspace_box), FarthestPointSample(N)]
+    try:
+        torch.manual_seed(0)
+        actions = env.action_spec.rand((4,))
+        td, td_ref = env.reset(), ref.reset()
+        for t in range(4):
+            dense = td_ref.clone()
+            for tr in chain:
+                dense = tr(dense)
+            assert torch.equal(td["point_cloud"], dense["point_cloud"]), f"step {t}"
+            for k in keys:
+                assert torch.equal(td[k], td_ref[k])
+            td["action"], td_ref["action"] = actions[t], actions[t]
+            td, td_ref = env.step(td)["next"], ref.step(td_ref)["next"]
+    finally:
+        env.close()
+        ref.close()

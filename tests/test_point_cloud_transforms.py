@@ -98,3 +98,36 @@ def test_voxelize_axis_order_and_grid_sample():
     torch.testing.assert_close(sampled.flatten(), torch.tensor([1.0, 1.0, 0.0, 0.0]))
     batched = voxelize(points.expand(2, 4, 3), None, box, 8)
     assert batched.shape == (2, 1, 8, 8, 8)
+
+
+@pytest.mark.parametrize("backend", ["fpsample", "torch"])
+def test_fused_point_cloud_matches_chain_on_synthetic_views(backend):
+    from envs.camera_geometry import transform_points
+    from envs.transforms import FusedPointCloud
+    from envs.transforms.fused import rigid_transform
+
+    g = torch.Generator().manual_seed(1)
+    h, w = 12, 16
+    k = torch.from_numpy(intrinsics_from_fovy(50.0, h, w)).expand(2, 3, 3)
+    poses = torch.stack([torch.from_numpy(look_at([1.5, 0.3, 1.0], [0, 0, 0])), torch.from_numpy(look_at([-1.0, 1.0, 1.2], [0, 0, 0.1]))])
+    depth = 1.0 + torch.rand(2, h, w, generator=g)
+    depth[depth > 1.8] = 0.0  # some invalid pixels
+    pixels = torch.randint(0, 256, (2, h, w, 3), dtype=torch.uint8, generator=g)
+    box = ((-0.4, -0.4, -0.3), (0.4, 0.4, 0.3))
+    td = TensorDict(depth=depth, intrinsics=k, extrinsics=poses, pixels=pixels, batch_size=[])
+    for tr in (DepthToPointCloud(), CropPointCloud(*box)):
+        td = tr(td)
+    for num in (16, 10_000):  # FPS and the "fewer valid points than N" padding
+        fused = FusedPointCloud(num, *box, backend=backend)
+        out = fused(depth, k, poses, pixels)
+        ref = farthest_point_sample(td["point_cloud"], num, td["point_cloud_mask"], backend=backend)
+        assert out.shape == (num, 6) and torch.equal(out, ref)
+    assert torch.equal(fused(depth, k, poses, pixels), out)  # cached rays give the same result
+    empty = FusedPointCloud(8, (5, 5, 5), (6, 6, 6), rgb=False)(depth, k, poses)
+    assert empty.shape == (8, 3) and (empty == 0).all()
+    pts = torch.randn(500, 3, generator=g)
+    assert torch.equal(rigid_transform(pts, poses[0]), transform_points(pts, poses[0]))
+    with pytest.raises(ValueError):
+        FusedPointCloud(8, (0, 0, 0), (1, -1, 1))
+    with pytest.raises(ValueError):
+        FusedPointCloud(8, (0, 0, 0), (1, 1, 1))(depth, k, poses)  # rgb=True needs pixels

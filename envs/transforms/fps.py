@@ -34,7 +34,8 @@ def fps_indices_fpsample(
     if exact:
         idx = fpsample.fps_sampling(xyz, num, start_idx=start_index)
     else:
-        idx = fpsample.bucket_fps_kdline_sampling(xyz, num, h=bucket_height, start_idx=start_index)
+        height = min(int(bucket_height), max(1, len(xyz).bit_length() - 1))  # fpsample needs 2**h <= P
+        idx = fpsample.bucket_fps_kdline_sampling(xyz, num, h=height, start_idx=start_index)
     return idx.astype(np.int64)
 
 
