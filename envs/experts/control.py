@@ -170,9 +170,15 @@ class DlsIk:
         self._jacp = np.zeros((3, model.nv))
         self._jacr = np.zeros((3, model.nv))
 
+    def _controlled_pos(self) -> np.ndarray:
+        d = self.scratch
+        pos = d.site_xpos[self.site]
+        point = getattr(self, "_point", None)
+        return pos.copy() if point is None else pos + d.site_xmat[self.site].reshape(3, 3) @ point
+
     def _error(self, target_pos, target_quat) -> np.ndarray:
         d = self.scratch
-        err = [target_pos - d.site_xpos[self.site]]
+        err = [target_pos - self._controlled_pos()]
         if target_quat is not None:
             cur = np.zeros(4)
             mujoco.mju_mat2Quat(cur, d.site_xmat[self.site])
@@ -191,11 +197,14 @@ class DlsIk:
         target_rot: np.ndarray | None = None,
         q_init: np.ndarray | None = None,
         q_nominal: np.ndarray | None = None,
+        point: np.ndarray | None = None,
     ) -> np.ndarray:
         """Joint values ``[len(joints)]`` placing the site at ``target_pos`` (and rotation matrix ``target_rot``).
 
         ``qpos`` is the full current ``[nq]`` configuration (fixes every joint IK doesn't move); ``q_init`` warm
         starts the IK joints (default: their values in ``qpos``); ``q_nominal`` is the posture to pull toward.
+        ``point`` ``[3]`` (site frame) controls a point rigidly attached to the site instead of its origin, e.g. the
+        head of a tool held in the hand.
         """
         m, d = self.model, self.scratch
         d.qpos[:] = qpos
@@ -206,6 +215,7 @@ class DlsIk:
             tq = np.zeros(4)
             mujoco.mju_mat2Quat(tq, np.asarray(target_rot, dtype=np.float64).reshape(9))
         w_nom = self.nominal_weight if q_nominal is not None else 0.0
+        self._point = None if point is None else np.asarray(point, dtype=np.float64).reshape(3)
         n = len(q)
         for _ in range(self.iters):
             d.qpos[self.qadr] = q
@@ -214,7 +224,10 @@ class DlsIk:
             e = self._error(target_pos, tq)
             if np.linalg.norm(e) < self.tol and w_nom == 0.0:
                 break
-            mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
+            if self._point is None:
+                mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
+            else:
+                mujoco.mj_jac(m, d, self._jacp, self._jacr, self._controlled_pos(), self.model.site_bodyid[self.site])
             J = self._jacp[:, self.dadr]
             if tq is not None:
                 J = np.vstack([J, self.rot_weight * self._jacr[:, self.dadr]])

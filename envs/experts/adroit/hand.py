@@ -24,18 +24,22 @@ FINGERS = (
 class HandPoser:
     """Builds full ``q_des`` vectors ``[nu]`` and turns them into actions for one Adroit model.
 
-    ``arm_gains`` maps an arm/wrist joint name to ``(kp, kd)``; every other actuated joint is a finger and is
-    driven by its own servo toward the target (``kp = 1``, the servo's stiffness, no extra damping).
+    ``arm_gains`` maps an arm/wrist joint name to ``(kp, kd)``; every other actuated joint is a finger, driven
+    with stiffness ``finger_kp`` and no extra damping. ``finger_kp = 1`` (default) is the servo's own stiffness,
+    i.e. the finger target is sent as a plain position target; grasps that must *squeeze* (a hammer handle, a door
+    lever) need ``finger_kp`` of several units, so that a finger blocked short of its target saturates its control.
     """
 
-    def __init__(self, model: mujoco.MjModel, arm_gains: dict[str, tuple[float, float]]):
+    def __init__(self, model: mujoco.MjModel, arm_gains: dict[str, tuple[float, float]], finger_kp: float = 1.0):
         self.servo = ServoActions(model)
         names = [model.joint(int(j)).name for j in model.actuator_trnid[:, 0]]
         self.index = {n: i for i, n in enumerate(names)}
         missing = [n for n in arm_gains if n not in self.index]
         if missing:
             raise KeyError(f"arm joints {missing} are not actuated in this model; actuated: {names}")
-        self.kp = np.ones(model.nu)
+        if not finger_kp > 0:
+            raise ValueError(f"finger_kp must be positive, got {finger_kp}")
+        self.kp = np.full(model.nu, float(finger_kp))
         self.kd = np.zeros(model.nu)
         for n, (kp, kd) in arm_gains.items():
             self.kp[self.index[n]], self.kd[self.index[n]] = kp, kd
