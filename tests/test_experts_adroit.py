@@ -87,3 +87,13 @@ def test_agent_pos_holds_robot_joints_only(task):
     assert not np.allclose(obj[0], obj[1]), "episodes should differ in object/goal state"
     np.testing.assert_array_equal(pos[0], sim.data.qpos[: sim.model.nu].astype(np.float32))
     env.close()
+
+
+def test_hammer_expert_succeeds_and_is_deterministic():
+    """Two fixed seeds (one low board, z~0.10 at seed 1004, which needs the raised aim) drive the nail home."""
+    first = _episodes("adroit/hammer", seed=7, episodes=2)
+    assert [bool(b["next", "success"][-1]) for b in first] == [True, True]
+    again = _episodes("adroit/hammer", seed=7, episodes=1)
+    torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
+    assert first[0]["action"].abs().max() <= 1.0
+    assert first[0]["expert", "q_des"].shape == (200, 26)

@@ -40,6 +40,7 @@ class HammerExpert(Controller):
         settle_steps: int = 5,
         raise_pitch: float = 0.15,
         max_strikes: int = 1,
+        min_aim_z: float = 0.125,
         finger_kp: float = 5.0,
         aim_x: float = 0.02,
         aim_y: float = 0.06,
@@ -50,7 +51,7 @@ class HammerExpert(Controller):
         self.back = np.array([0.0, backswing_yaw, backswing_wrist, 0.0])
         self.aim = np.array([aim_x, aim_y, aim_z])
         self.overshoot, self.strike_steps = overshoot, int(strike_steps)
-        self.raise_pitch, self.max_strikes = raise_pitch, int(max_strikes)
+        self.raise_pitch, self.max_strikes, self.min_aim_z = raise_pitch, int(max_strikes), min_aim_z
         self.windup, self.settle, self.done_tol = int(windup_steps), int(settle_steps), 0.005
         self.cycle = self.windup + self.strike_steps + self.settle
         # Pre-grasp arm posture: lowest pitch, wrist flexed, slight yaw; closed grip with the thumb opposed.
@@ -78,7 +79,9 @@ class HammerExpert(Controller):
             self.point = rot.T @ (tool - palm)
         nail, _ = site_pose(m, d, "S_target")
         q = d.qpos[self.hand.servo.qadr[self.hand.arm]].copy() if self.hit is None else self.hit
-        self.hit = self.ik.solve(d.qpos, nail + self.aim, q_init=q, point=self.point)
+        target = nail + self.aim
+        target[2] = max(target[2], self.min_aim_z)  # low boards: strike the upper part of the nail head
+        self.hit = self.ik.solve(d.qpos, target, q_init=q, point=self.point)
         self.backswing = np.clip(self.hit + self.back, self.ik.lo, self.ik.hi)
 
     def _nail_done(self, sim: Any) -> bool:
