@@ -111,9 +111,8 @@ class Evaluator:
     def env(self) -> EnvBase:
         if self._env is None:
             n = self.cfg.n_envs
-            if n == 1:
-                self._env = self.env_factory()
-            elif self.cfg.parallel:
+            # Always a batched env (even for one copy): policies then see the same [n_envs, ...] layout.
+            if self.cfg.parallel and n > 1:
                 self._env = ParallelEnv(n, self.env_factory, mp_start_method="spawn")
             else:
                 self._env = SerialEnv(n, self.env_factory)

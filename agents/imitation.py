@@ -1,0 +1,215 @@
+"""One imitation-learning run, shared by every recipe: demos -> agent -> windows -> trainer -> Collector evaluation.
+
+The data flows one way::
+
+    expert + make_env --collect_demos--> DemoDataset (cached on disk)
+        --WindowSampler--> batches [B] --Trainer(loss)--> weights + EMA + checkpoints
+        --Evaluator(Collector over make_env copies, RecedingHorizonPolicy)--> evals.jsonl, GIFs, results table
+
+A recipe only defines its config dataclass (an :class:`ImitationConfig` subclass with a ``model`` field), its
+presets and a ``build_agent(cfg, shapes, action_dim) -> AgentParts`` function, then calls :func:`run_imitation`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from agents.evaluation import Evaluator, results_table, summarize_runs
+from agents.receding_horizon import RecedingHorizonPolicy
+from agents.training import (
+    ExperimentConfig,
+    RunLogger,
+    StepSeededBatches,
+    Trainer,
+    config_to_dict,
+    resolve_device,
+    seed_everything,
+)
+
+__all__ = ["AgentParts", "DataConfig", "ImitationConfig", "qualify_task", "replace_model", "resolve_run", "run_imitation"]
+
+
+@dataclass
+class DataConfig:
+    """Which demonstrations and observations a run uses. Changing any of these changes the demo cache key."""
+
+    num_demos: int = 10
+    """expert episodes kept (DP3/DP4 use 10)."""
+    demo_seed: int = 0
+    """seed of the demonstration episodes (the same for every agent and training seed, so all see the same data)."""
+    image_size: tuple[int, int] = (84, 84)
+    num_points: int = 512
+    cameras: tuple[str, ...] | None = None
+    """camera names; None = the task's default camera."""
+    min_success_steps: int = 5
+    """keep an expert episode only if success holds this many consecutive steps."""
+    stop_after_success: bool = False
+    """end stored episodes once success has held (MetaWorld's scripted policies sometimes undo a success)."""
+
+    def __post_init__(self) -> None:
+        self.image_size = tuple(int(s) for s in self.image_size)
+        if self.cameras is not None:
+            self.cameras = tuple(self.cameras)
+        if self.num_demos < 1:
+            raise ValueError(f"data.num_demos must be >= 1, got {self.num_demos}")
+        if len(self.image_size) != 2 or min(self.image_size) < 8:
+            raise ValueError(f"data.image_size must be (H, W) with both >= 8, got {self.image_size}")
+        if self.num_points < 1:
+            raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
+
+
+@dataclass
+class ImitationConfig(ExperimentConfig):
+    """Base of every imitation recipe config; subclasses add a ``model`` field with the agent's config."""
+
+    run_dir: str = field(default="auto", metadata={"fingerprint": False})
+    """output folder; ``auto`` = ``runs/<agent>/<task>/seed<S>``."""
+    data: DataConfig = field(default_factory=DataConfig)
+
+
+@dataclass
+class AgentParts:
+    """What a recipe's ``build_agent`` returns.
+
+    Attributes:
+        policy: the module trained and evaluated (a ``DiffusionPolicy`` or anything with ``predict_action``,
+            ``obs_encoder.obs_keys``, ``n_obs_steps``, ``n_action_steps``, ``horizon`` and ``fit_normalizers``).
+        loss: the ``LossModule`` the trainer minimises (diffusion loss, or a ``CompositeLoss`` with auxiliaries).
+        sampler_keys: observation keys the loss reads from ``("obs", key)`` (policy keys plus world-model keys).
+        next_obs_keys: keys needed at ``("next_obs", key)`` (empty when no world model is trained).
+        after_training: optional hook ``(run_dir, policy, loss, sampler) -> None`` (e.g. render preview PNGs).
+    """
+
+    policy: nn.Module
+    loss: nn.Module
+    sampler_keys: Sequence[str]
+    next_obs_keys: Sequence[str] = ()
+    after_training: Callable[..., None] | None = None
+
+
+def qualify_task(task: str, suite: str) -> str:
+    """``"door"`` -> ``"adroit/door"`` for recipes that take a bare task name; qualified names pass through."""
+    return task if "/" in task else f"{suite}/{task}"
+
+
+def resolve_run(cfg: ImitationConfig, suite: str) -> ImitationConfig:
+    """Qualify a bare task name with ``suite`` and turn ``run_dir="auto"`` into ``runs/<agent>/<task>/seed<S>``."""
+    cfg = dataclasses.replace(cfg, task=qualify_task(cfg.task, suite))
+    if cfg.run_dir == "auto":
+        task = cfg.task.replace("/", "_")
+        cfg = dataclasses.replace(cfg, run_dir=f"runs/{cfg.agent}/{task}/seed{cfg.train.seed}")
+    return cfg
+
+
+def _env_observations(keys: Sequence[str], with_pixels: bool) -> tuple[str, ...]:
+    wanted = list(dict.fromkeys(keys))
+    if with_pixels and "pixels" not in wanted:
+        wanted.append("pixels")  # evaluation videos
+    return tuple(wanted)
+
+
+def _env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, Any]:
+    kwargs: dict[str, Any] = dict(
+        image_size=cfg.data.image_size, num_points=cfg.data.num_points, observations=tuple(observations)
+    )
+    if cfg.data.cameras is not None:
+        kwargs["cameras"] = list(cfg.data.cameras) if len(cfg.data.cameras) > 1 else cfg.data.cameras[0]
+    return kwargs
+
+
+def run_imitation(
+    cfg: ImitationConfig,
+    build_agent: Callable[[Any, dict[str, tuple[int, ...]], int], AgentParts],
+    data_keys: Sequence[str],
+) -> dict[str, Any]:
+    """Run one full experiment and return its summary (also written to ``<run_dir>/results.{json,md}``).
+
+    Args:
+        cfg: the resolved config (saved with every checkpoint by the trainer).
+        build_agent: ``(cfg.model, {key: per-step shape}, action_dim) -> AgentParts``.
+        data_keys: observation keys recorded in the demos (everything the agent or its world model reads).
+    """
+    from envs import make_env
+    from envs.demos import collect_demos
+
+    seed_everything(cfg.train.seed)
+    run_dir = Path(cfg.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    device = resolve_device(cfg.train.device)
+    timings: dict[str, float] = {}
+
+    # 1. demonstrations (cached by task, observations, sizes, episodes and seed)
+    t0 = time.perf_counter()
+    demo_obs = _env_observations(data_keys, with_pixels=False)
+    demos = collect_demos(
+        cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=_env_kwargs(cfg, demo_obs),
+        min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
+    )
+    timings["demos_s"] = time.perf_counter() - t0
+
+    # 2. agent, normalisers fitted on the demonstrations
+    shapes = {k: tuple(demos.data[k].shape[1:]) for k in data_keys}
+    action_dim = int(demos.data["action"].shape[-1])
+    parts = build_agent(cfg.model, shapes, action_dim)
+    parts.policy.fit_normalizers(demos.data)
+
+    # 3. training windows (resumable: the batch of step i depends only on (seed, i))
+    from envs.window_sampler import WindowSampler
+
+    policy = parts.policy
+    sampler = WindowSampler(
+        demos, n_obs_steps=policy.n_obs_steps, horizon=policy.horizon, keys=list(parts.sampler_keys),
+        next_obs=list(parts.next_obs_keys) if parts.next_obs_keys else False, batch_size=cfg.train.batch_size,
+        seed=cfg.train.seed, device=device, n_action_steps=policy.n_action_steps,
+    )
+    batch_size = cfg.train.batch_size
+
+    def sample(generator: torch.Generator):
+        windows = torch.randint(sampler.num_windows, (batch_size,), generator=generator)
+        return sampler.batch(windows)
+
+    batches = StepSeededBatches(sample, seed=cfg.train.seed, length=max(1, sampler.num_windows // batch_size))
+
+    # 4. closed-loop evaluation through a Collector (same episodes for every agent: EvalConfig seeds them)
+    eval_obs = _env_observations(policy.obs_encoder.obs_keys, with_pixels=cfg.eval.save_video)
+    env_factory = functools.partial(make_env, cfg.task, **_env_kwargs(cfg, eval_obs))
+    evaluator = Evaluator(env_factory, cfg.eval, out_dir=run_dir / "eval",
+                          policy_factory=RecedingHorizonPolicy.from_policy, device=device)
+    logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
+
+    # 5. train
+    t0 = time.perf_counter()
+    try:
+        trainer = Trainer(policy, parts.loss, batches, cfg.train, run_dir, evaluate=evaluator, logger=logger,
+                          agent=cfg.agent, config=cfg)
+        fit_summary = trainer.fit()
+        timings["train_and_eval_s"] = time.perf_counter() - t0
+        if parts.after_training is not None:
+            parts.after_training(run_dir, trainer.ema_model, parts.loss, sampler)
+    finally:
+        evaluator.close()
+        logger.close()
+
+    summary = summarize_runs([run_dir], out_dir=run_dir, best_k=cfg.eval.best_k)
+    summary["timings"] = timings
+    summary["fit"] = {k: v for k, v in fit_summary.items() if isinstance(v, (int, float, str))}
+    (run_dir / "run_summary.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
+    print(results_table(summary))
+    print(f"[rl4d] demos {timings['demos_s']:.0f} s, training + evaluation {timings['train_and_eval_s']:.0f} s; "
+          f"outputs in {run_dir}")
+    return summary
+
+
+def replace_model(cfg: ImitationConfig, **model_overrides) -> ImitationConfig:
+    """A copy of ``cfg`` with fields of ``cfg.model`` replaced (used by ablation presets)."""
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, **model_overrides))
