@@ -56,6 +56,10 @@ def test_fast_path_same_outputs_and_grads(horizon):
     with torch.no_grad(), fast.reuse_kernels():  # kernels trimmed once, reused across calls
         assert torch.allclose(fast(x, t, c), out_f, atol=1e-5)
         assert torch.allclose(fast(x, t, c), out_f, atol=1e-5)
+        steps = torch.tensor([90, 50, 3])
+        fast.plan_conditioning(steps, c)  # FiLM for all steps at once, same outputs
+        for s in steps:
+            assert torch.allclose(fast(x, s, c), ref(x, s, c), atol=1e-5)
     with torch.no_grad():  # outside the block weight updates are always seen
         for p in list(fast.parameters()) + list(ref.parameters()):
             p.data.mul_(1.1)

@@ -222,6 +222,7 @@ class ConditionalUnet1D(nn.Module):
         self.down_dims = down_dims
         self.fast_short_conv = fast_short_conv
         self._film_cat: tuple | None = None
+        self._planned: tuple | None = None  # (global_cond, {timestep: per-block FiLM outputs})
         self.n_downsamples = len(down_dims) - 1
         dsed = diffusion_step_embed_dim
         self.step_encoder = nn.Sequential(
@@ -272,6 +273,22 @@ class ConditionalUnet1D(nn.Module):
             for m in convs:
                 m.kernel_cache = None
             self._film_cat = None
+            self._planned = None
+
+    @torch.no_grad()
+    def plan_conditioning(self, timesteps: torch.Tensor, global_cond: torch.Tensor) -> None:
+        """Inside :meth:`reuse_kernels`: compute every block's FiLM scale/bias for all ``timesteps`` ``[S]`` of a
+        chunk at once (one matrix product), for this exact ``global_cond`` ``[B, C]``; ``forward`` calls with one of
+        these timesteps and the same condition tensor then skip the step encoder and FiLM layers."""
+        if self._film_cat is None:
+            return
+        weight, bias, sizes = self._film_cat
+        steps = timesteps.to(global_cond.device).reshape(-1)
+        s, b = steps.shape[0], global_cond.shape[0]
+        temb = self.step_encoder(steps)  # [S, dsed]
+        cond = torch.cat([temb[:, None].expand(s, b, -1), global_cond[None].expand(s, b, -1)], dim=-1)
+        films = F.linear(F.mish(cond), weight, bias)  # [S, B, sum(2 * C_out)]
+        self._planned = (global_cond, {int(t): films[i].split(sizes, dim=-1) for i, t in enumerate(steps.tolist())})
 
     def _res_blocks(self) -> list[ConditionalResidualBlock1D]:
         """Residual blocks in the order ``forward`` runs them."""
@@ -295,13 +312,18 @@ class ConditionalUnet1D(nn.Module):
         batch = sample.shape[0]
         if not torch.is_tensor(timestep):
             timestep = torch.tensor([timestep], device=sample.device)
-        timestep = timestep.to(sample.device).reshape(-1).expand(batch)
-        cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
-
-        films = iter([None] * 64)
-        if self._film_cat is not None and not torch.is_grad_enabled():
-            weight, bias, sizes = self._film_cat
-            films = iter(F.linear(F.mish(cond), weight, bias).split(sizes, dim=1))
+        planned = None
+        if self._planned is not None and self._planned[0] is global_cond and timestep.numel() == 1:
+            planned = self._planned[1].get(int(timestep))
+        if planned is not None and not torch.is_grad_enabled():
+            cond, films = None, iter(planned)
+        else:
+            timestep = timestep.to(sample.device).reshape(-1).expand(batch)
+            cond = torch.cat([self.step_encoder(timestep), global_cond], dim=-1)
+            films = iter([None] * 64)
+            if self._film_cat is not None and not torch.is_grad_enabled():
+                weight, bias, sizes = self._film_cat
+                films = iter(F.linear(F.mish(cond), weight, bias).split(sizes, dim=1))
 
         x = sample.transpose(1, 2)  # [B, A, T]
         skips = []
