@@ -1,13 +1,19 @@
-"""Env speed: make_env (RGB-D + point cloud) vs the raw simulator doing the same step + render, and FPS cost.
+"""Env speed: ``make_env`` vs the raw simulator doing the same step + render, measured in the same run.
 
-References measured in the same run:
-* ``raw_stock``: unwrapped gymnasium env ``step`` + ``mujoco.Renderer`` (same small buffer, no MSAA/shadows/
-  reflections) ``render()`` for RGB and again in depth mode (the stock two-call way).
-* ``raw_1pass``: the same step + one ``mjr_render`` reading RGB and depth together (what our renderer does).
-Ratios > 1 mean make_env is slower. FPS: our ``farthest_point_sample`` vs ``fpsample.bucket_fps_kdline_sampling``
-called directly on the same cropped cloud.
+Per task and image size, each timed for ``--steps`` random actions, repetitions **interleaved** (rep 1 of every
+variant, then rep 2, ...) so a busy machine slows all of them alike; the median over ``--reps`` is printed:
 
-    python benchmarks/env_speed.py [--steps 100]
+* ``raw``: unwrapped gymnasium env ``step`` + ``mujoco.Renderer`` scene update + one ``mjr_render`` reading RGB
+  and depth together (same small buffer, no MSAA/shadows/reflections): the floor for an RGB-D env.
+* ``make_env``: RGB-D + camera matrices + 512-point cloud (``env.step`` + ``step_mdp``, as ``rollout`` does).
+* ``rgbd``: ``make_env`` without the point cloud.
+* ``chain``: the public ``DepthToPointCloud -> CropPointCloud -> FarthestPointSample`` transforms on the base env
+  (what ``make_env`` did before the fused path; identical observations).
+* ``state``: ``observations=("agent_pos",)`` vs raw ``gym_env.step`` alone.
+
+Ratios > 1 mean slower than the raw reference. Also: FPS cost alone on the cropped cloud.
+
+    python benchmarks/env_speed.py [--steps 100] [--reps 3]
 """
 
 from __future__ import annotations
@@ -24,104 +30,138 @@ import fpsample  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from torchrl.envs import Compose, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from envs import get_sim, make_env  # noqa: E402
-from envs.transforms import farthest_point_sample  # noqa: E402
+from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample  # noqa: E402
+
+RENDER = ("pixels", "depth", "intrinsics", "extrinsics")
 
 
-def time_make_env(task, hw, steps):
-    env = make_env(task, image_size=hw, num_points=512, seed=0)
-    td = env.reset()
-    action_dim = env.action_spec.shape[-1]
-    rng = np.random.default_rng(0)
-    actions = torch.from_numpy(rng.uniform(-1, 1, (steps, action_dim)).astype(np.float32))
-    t0 = time.perf_counter()
-    for i in range(steps):
-        td["action"] = actions[i]
-        td = step_mdp(env.step(td))
-    dt = time.perf_counter() - t0
-    env.close()
-    return steps / dt
+class EnvRunner:
+    """Times ``steps`` env steps (fresh reset before each repetition, not timed)."""
+
+    def __init__(self, env):
+        self.env = env
+        self.actions = torch.from_numpy(
+            np.random.default_rng(0).uniform(-1, 1, (1000, env.action_spec.shape[-1])).astype(np.float32)
+        )
+
+    def __call__(self, steps):
+        env = self.env
+        td = env.reset()
+        t0 = time.perf_counter()
+        for i in range(steps):
+            td["action"] = self.actions[i]
+            td = step_mdp(env.step(td))
+        return steps / (time.perf_counter() - t0)
+
+    def close(self):
+        self.env.close()
 
 
-def time_raw(task, hw, steps, one_pass):
-    env = make_env(task, observations=("agent_pos",), seed=0)  # same simulator handle, no rendering
-    env.reset()
-    sim = get_sim(env)
-    m, d, gym_env = sim.model, sim.data, sim.gym_env
-    m.vis.global_.offwidth, m.vis.global_.offheight = hw[1], hw[0]
-    m.vis.quality.offsamples = 0
-    r = mujoco.Renderer(m, *hw)
-    r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-    r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-    cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, env.task.default_camera)
-    rgb = np.empty((*hw, 3), np.uint8)
-    z = np.empty(hw, np.float32)
-    rng = np.random.default_rng(0)
-    actions = rng.uniform(-1, 1, (steps, env.action_spec.shape[-1]))
-    t0 = time.perf_counter()
-    for i in range(steps):
-        gym_env.step(actions[i])
-        r.update_scene(d, cam)
-        if one_pass:
-            mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
-            mujoco.mjr_readPixels(rgb, z, r._rect, r._mjr_context)
-        else:
-            r.render()
-            r.enable_depth_rendering()
-            r.render()
-            r.disable_depth_rendering()
-    dt = time.perf_counter() - t0
-    r.close()
-    env.close()
-    return steps / dt
+class RawRunner:
+    """The same simulator, stepped directly; optionally rendered with one ``mjr_render`` + ``mjr_readPixels``."""
+
+    def __init__(self, task, hw):
+        self.env = make_env(task, observations=("agent_pos",), seed=0)  # same simulator handle, no rendering
+        self.sim = get_sim(self.env)
+        self.actions = np.random.default_rng(0).uniform(-1, 1, (1000, self.env.action_spec.shape[-1]))
+        self.r = None
+        if hw is not None:
+            m = self.sim.model
+            m.vis.global_.offwidth, m.vis.global_.offheight = hw[1], hw[0]
+            m.vis.quality.offsamples = 0
+            self.r = mujoco.Renderer(m, *hw)
+            self.r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+            self.r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+            self.cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, self.env.task.default_camera)
+            self.rgb = np.empty((*hw, 3), np.uint8)
+            self.z = np.empty(hw, np.float32)
+
+    def __call__(self, steps):
+        self.env.reset()
+        gym_env, d, r = self.sim.gym_env, self.sim.data, self.r
+        t0 = time.perf_counter()
+        for i in range(steps):
+            gym_env.step(self.actions[i])
+            if r is not None:
+                r.update_scene(d, self.cam)
+                mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
+                mujoco.mjr_readPixels(self.rgb, self.z, r._rect, r._mjr_context)
+        return steps / (time.perf_counter() - t0)
+
+    def close(self):
+        if self.r is not None:
+            self.r.close()
+        self.env.close()
 
 
-def time_fps(task, repeats=30):
-    env = make_env(task, image_size=(128, 128), num_points=512, seed=0)
-    env = env  # the dense, cropped cloud before FPS:
-    base = env.base_env
-    td = base.reset()
+def chain_env(task, hw, num_points=512):
+    """The pre-fused pipeline: base env renders RGB-D, three public transforms build the cloud."""
+    base = make_env(task, image_size=hw, observations=("agent_pos",) + RENDER, seed=0).base_env
+    lo, hi = base.task.workspace_box
+    return TransformedEnv(
+        base, Compose(DepthToPointCloud(), CropPointCloud(lo, hi), FarthestPointSample(num_points))
+    )
+
+
+def fps_cost(task, hw, repeats=30):
+    env = chain_env(task, hw)
+    td = env.base_env.reset()
     for t in env.transform[:2]:
         td = t(td)
-    pts, mask = td["point_cloud"], td["point_cloud_mask"]
-    xyz = pts[mask][:, :3].numpy()
+    xyz = td["point_cloud"][td["point_cloud_mask"]][:, :3].numpy().copy()
     env.close()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        farthest_point_sample(pts, 512, mask, backend="fpsample")
-    ours = (time.perf_counter() - t0) / repeats
+    if len(xyz) <= 512:
+        return len(xyz), 0.0
     t0 = time.perf_counter()
     for _ in range(repeats):
         fpsample.bucket_fps_kdline_sampling(xyz, 512, h=5, start_idx=0)
-    ref = (time.perf_counter() - t0) / repeats
-    t0 = time.perf_counter()
-    farthest_point_sample(pts, 512, mask, backend="torch")
-    torch_ms = time.perf_counter() - t0
-    return len(xyz), ours * 1e3, ref * 1e3, torch_ms * 1e3
+    return len(xyz), (time.perf_counter() - t0) / repeats * 1e3
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100)
+    parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--tasks", nargs="+", default=["adroit/door", "metaworld/button-press-v3"])
+    parser.add_argument("--sizes", nargs="+", type=int, default=[84, 128])
     args = parser.parse_args()
     torch.set_num_threads(1)
     for task in args.tasks:
-        for hw in [(84, 84), (128, 128)]:
-            ours = time_make_env(task, hw, args.steps)
-            stock = time_raw(task, hw, args.steps, one_pass=False)
-            onepass = time_raw(task, hw, args.steps, one_pass=True)
-            print(
-                f"{task:28s} {hw[0]}x{hw[1]}: make_env {ours:6.1f} steps/s | raw_stock {stock:6.1f} "
-                f"(ratio {stock / ours:4.2f}) | raw_1pass {onepass:6.1f} (ratio {onepass / ours:4.2f})"
-            )
-        n, ours_ms, ref_ms, torch_ms = time_fps(task)
+        runners = {"state_raw": RawRunner(task, None), "state": EnvRunner(make_env(task, observations=("agent_pos",), seed=0))}
+        for s in args.sizes:
+            hw = (s, s)
+            runners[f"raw{s}"] = RawRunner(task, hw)
+            runners[f"make_env{s}"] = EnvRunner(make_env(task, image_size=hw, num_points=512, seed=0))
+            runners[f"rgbd{s}"] = EnvRunner(make_env(task, image_size=hw, observations=("agent_pos",) + RENDER, seed=0))
+            runners[f"chain{s}"] = EnvRunner(chain_env(task, hw))
+        for r in runners.values():  # warm-up (GL contexts, caches)
+            r(5)
+        results = {k: [] for k in runners}
+        for _ in range(args.reps):
+            for k, r in runners.items():
+                results[k].append(r(args.steps))
+        for r in runners.values():
+            r.close()
+        med = {k: float(np.median(v)) for k, v in results.items()}
         print(
-            f"{task:28s} FPS 512 of {n} pts: ours {ours_ms:5.2f} ms | fpsample direct {ref_ms:5.2f} ms "
-            f"(ratio {ours_ms / ref_ms:4.2f}) | torch path {torch_ms:6.1f} ms"
+            f"{task:28s} state-only: make_env {med['state']:7.1f} steps/s | raw step {med['state_raw']:7.1f} "
+            f"(ratio {med['state_raw'] / med['state']:4.2f})"
         )
+        for s in args.sizes:
+            raw = med[f"raw{s}"]
+            n, fps_ms = fps_cost(task, (s, s))
+            print(
+                f"{task:28s} {s}x{s}: raw {raw:6.1f} steps/s | make_env {med[f'make_env{s}']:6.1f} "
+                f"(ratio {raw / med[f'make_env{s}']:4.2f}) | rgbd {med[f'rgbd{s}']:6.1f} "
+                f"(ratio {raw / med[f'rgbd{s}']:4.2f}) | chain {med[f'chain{s}']:6.1f} "
+                f"(ratio {raw / med[f'chain{s}']:4.2f}) | FPS alone {fps_ms:4.2f} ms on {n} pts "
+                f"({fps_ms * raw / 10:4.1f} % of a raw step)"
+            )
+    print(f"(medians of {args.reps} interleaved repetitions of {args.steps} steps; load {os.getloadavg()[0]:.1f})")
 
 
 if __name__ == "__main__":

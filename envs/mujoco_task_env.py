@@ -289,7 +289,9 @@ class MujocoTaskEnv(EnvBase):
         return self._to_td(obs)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().to("cpu", torch.float64).numpy()
+        action = tensordict.get("action").detach()
+        action = action.numpy() if action.device.type == "cpu" else action.cpu().numpy()
+        action = action.astype(np.float64)  # numpy cast: cheaper than torch's .to(float64) for a small vector
         reward, success, terminated = self.sim.step(np.clip(action, -1.0, 1.0))
         self._step_count += 1
         truncated = self._step_count >= self.max_episode_steps
