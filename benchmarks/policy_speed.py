@@ -4,9 +4,9 @@ Adroit-hammer shapes (512x3 cloud, 24-d state, 26-d action, horizon 4, 2 obs ste
 to DP3's public implementation measured on this machine (platform-facts.md; not the same run) and as a same-run
 ratio against a reference: the same model in plain eager fp32 (``fast_short_conv=False``,
 ``sparse_point_backward=False``) with a default (foreach) AdamW. Ours: ``fast_short_conv=True`` (padding-only conv
-taps dropped, short convs as matrix products; same math), ``sparse_point_backward=True`` (back-prop only through
-the max-pool winners; same gradients) and fused AdamW. Wall and process-CPU times are both printed: on a shared
-machine CPU time is the steadier one.
+taps dropped, short convs as matrix products, per-chunk kernel reuse and FiLM planning; same math),
+``sparse_point_backward=True`` (back-prop only through the max-pool winners; same gradients) and fused AdamW.
+Wall and process-CPU times are both printed: on a shared machine CPU time is the steadier one.
 A training step = DiffusionLoss forward + backward + AdamW step.
 
     python benchmarks/policy_speed.py --configs quick paper --reps 3 --train-reps 1

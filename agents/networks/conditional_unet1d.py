@@ -11,10 +11,15 @@ vector ``[B, C]`` (the observation encoding). Layout, as in Chi et al. 2023 and 
 So the sequence is down-sampled ``len(down_dims) - 1`` times and the horizon must be a multiple of
 ``2 ** (len(down_dims) - 1)`` (horizon 4 works with three widths).
 
-Speed: at DP3's horizon 4 the deepest levels run on sequences of length 1 and 2, where most taps of a size-5
-"same" convolution only ever see zero padding. ``fast_short_conv=True`` (default) drops those taps (exactly the same
-math: the dropped products are with zeros) and runs length-1 convolutions as a matrix product; PyTorch's CPU
-convolution is slow for such tiny lengths. ``fast_short_conv=False`` gives the plain reference formulation.
+Speed (``fast_short_conv=True``, the default; ``False`` gives the plain reference formulation; same math either
+way, checked by tests/test_unet.py):
+- at DP3's horizon 4 the deepest levels run on sequences of length 1 and 2, where most taps of a size-5 "same"
+  convolution only ever multiply zero padding: those taps are dropped;
+- convolutions and transposed convolutions on sequences of length <= ``SHORT_LENGTH`` run as matrix products
+  (im2col / col2im): PyTorch's CPU convolution takes a slow generic path for such short inputs;
+- while sampling one chunk (:meth:`ConditionalUnet1D.reuse_kernels`, used by ``DiffusionPolicy.sample``) the
+  trimmed kernels are built once, and :meth:`ConditionalUnet1D.plan_conditioning` computes every block's FiLM
+  scale/bias for all denoising steps in one matrix product.
 """
 
 from __future__ import annotations
