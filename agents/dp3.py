@@ -45,7 +45,7 @@ class DP3Config:
     point_cloud_key: str = "point_cloud"
     state_key: str = "agent_pos"
     use_pc_color: bool = False            # xyz (3) or xyzrgb (6) into the point encoder
-    normalize_point_cloud: bool = False   # min-max normalise xyz (DP3 does; the crop box already bounds it)
+    normalize_point_cloud: bool = True    # min-max normalise xyz to [-1, 1] on the demos, as DP3 does
     pc_out_dim: int = 64
     pc_hidden_dims: tuple[int, ...] = (64, 128, 256)
     state_hidden_dims: tuple[int, ...] = (64, 64)

@@ -56,10 +56,10 @@ class MinMaxNormalizer(nn.Module):
             x = torch.as_tensor(data[key])
             if x.shape[-1] < d:
                 raise ValueError(f"{key!r} has {x.shape[-1]} channels, the normaliser expects at least {d}")
-            x = x[..., :d].reshape(-1, d).double()
+            x = x[..., :d].reshape(-1, d)
             if x.shape[0] == 0:
                 raise ValueError(f"cannot fit normaliser on an empty {key!r}")
-            lo, hi = x.min(0).values, x.max(0).values
+            lo, hi = x.amin(0).double(), x.amax(0).double()
             span = hi - lo
             constant = span < _EPS
             scale = torch.where(constant, torch.ones_like(span), 2.0 / span.clamp_min(_EPS))

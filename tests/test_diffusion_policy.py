@@ -75,7 +75,7 @@ def test_predict_action_shape_denormalised_and_deterministic():
     torch.manual_seed(0)
     policy, _ = make_dp3_agent(DP3Config.quick(down_dims=(16, 32, 64), blocks_per_level=1), SHAPES, 3)
     demos = {"action": torch.rand(100, 3) * 10 + 50, "agent_pos": torch.randn(100, 5),
-             "is_terminal_obs": torch.zeros(100, 1, dtype=torch.bool)}
+             "point_cloud": torch.rand(100, 64, 6), "is_terminal_obs": torch.zeros(100, 1, dtype=torch.bool)}
     demos["action"][-1] = 0.0  # a terminal-observation row: its zero action must not widen the action range
     demos["is_terminal_obs"][-1] = True
     policy.fit_normalizers(demos)
@@ -102,7 +102,8 @@ def _train(seed, steps=40):
     td = _batch(16, seed=1)
     # a learnable task: the action chunk is a function of the state
     td["action"] = td["obs", "agent_pos"][:, -1:, :3].expand(-1, 4, -1) * torch.tensor([1.0, 2.0, 3.0])
-    policy.fit_normalizers({"action": td["action"].reshape(-1, 3), "agent_pos": td["obs", "agent_pos"]})
+    policy.fit_normalizers({"action": td["action"].reshape(-1, 3), "agent_pos": td["obs", "agent_pos"],
+                            "point_cloud": td["obs", "point_cloud"]})
     opt = torch.optim.AdamW(loss.parameters(), lr=1e-3)
     losses = []
     for _ in range(steps):
