@@ -37,7 +37,7 @@ def quick() -> DP3MetaWorldConfig:
 
 
 def paper() -> DP3MetaWorldConfig:
-    """DP3's settings: UNet 512/1024/2048, batch 128, 3000 epochs-equivalent of steps (GPU)."""
+    """DP3's settings: UNet 512/1024/2048, horizon 4, To 2, Ta 3, batch 128 (GPU)."""
     return DP3MetaWorldConfig(
         model=DP3Config.paper(),
         data=DataConfig(num_demos=10, stop_after_success=True),
@@ -53,8 +53,7 @@ def build_agent(model: DP3Config, shapes, action_dim: int) -> AgentParts:
 
 def main(argv=None) -> dict:
     cfg = parse_config(DP3MetaWorldConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
-    cfg = resolve_run(cfg, suite="metaworld")
-    return run_imitation(cfg, build_agent, data_keys=("agent_pos", "point_cloud"))
+    return run_imitation(resolve_run(cfg, suite="metaworld"), build_agent, data_keys=("agent_pos", "point_cloud"))
 
 
 if __name__ == "__main__":

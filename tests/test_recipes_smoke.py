@@ -1,0 +1,55 @@
+"""End-to-end smoke runs of the DP3 and DP recipes: real expert demos, a few real training steps, one evaluation
+episode through a Collector, and the results files a user reads."""
+
+import json
+
+import pytest
+
+
+def _tiny_args(run_dir, task):
+    return [
+        "--task", task, "--run_dir", str(run_dir),
+        "--data.num_demos", "2", "--data.image_size", "40", "40", "--data.num_points", "64",
+        "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.eval_every", "0",
+        "--train.checkpoint_every", "2", "--train.progress_bar", "False",
+        "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "12", "--wandb.mode", "disabled",
+    ]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("recipe", ["dp3_metaworld", "dp_metaworld"])
+def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, monkeypatch):
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+    module = __import__(f"recipes.{recipe}", fromlist=["main"])
+    run_dir = tmp_path / "run"
+    summary = module.main(_tiny_args(run_dir, "reach-v3"))
+
+    group = summary["groups"][0]
+    assert group["task"] == "metaworld/reach-v3"
+    assert 0.0 <= group["final_mean"] <= 1.0
+    evals = [json.loads(line) for line in (run_dir / "evals.jsonl").read_text().splitlines()]
+    assert evals[-1]["step"] == 4 and evals[-1]["episodes"] == 1
+    assert (run_dir / "results.md").read_text().startswith("| agent")
+    assert sorted(p.name for p in (run_dir / "checkpoints").iterdir())  # checkpoints written
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["data"]["num_demos"] == 2 and config["train"]["steps"] == 4
+
+
+@pytest.mark.slow
+def test_dp3_resume_continues_a_finished_run_without_retraining(tmp_path, monkeypatch):
+    from recipes import dp3_adroit
+
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+    run_dir = tmp_path / "run"
+    args = _tiny_args(run_dir, "relocate")
+    first = dp3_adroit.main(args)
+    again = dp3_adroit.main(args + ["--resume"])
+    assert again["runs"][0]["final_step"] == first["runs"][0]["final_step"] == 4
+
+
+def test_unknown_config_key_is_a_clear_error(capsys):
+    from recipes import dp3_metaworld
+
+    with pytest.raises(SystemExit):
+        dp3_metaworld.main(["--train.learning_rate", "1e-3"])
+    assert "learning_rate" in capsys.readouterr().err
