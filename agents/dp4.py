@@ -1,0 +1,209 @@
+"""DP4 (4D Diffusion Policy, Liu et al. 2025): DP3 + a global voxel encoder + a dynamic Gaussian world model loss.
+
+Policy (what runs at test time): per frame, DP3's point encoder (local, cropped cloud), the state MLP and the
+pooled feature of a 3D CNN over the voxelised cloud (global) condition DP3's Conv1D diffusion UNet. Nothing else:
+inference costs DP3's plus the voxel encoder's pooled branch.
+
+Loss (training only): ``DP4Loss = CompositeLoss(DiffusionLoss, [AuxiliaryLoss(DynamicGaussianWorldModelLoss)])``.
+The policy encoder hands its per-point features and the current frame's feature volume to the world model through
+``("dp4", ...)`` in the batch (see :mod:`encoders.dp4_observation`), so the world model's 3D loss (render the
+regressed Gaussians into the observed view vs RGB-D) and 4D loss (deform them with ``a_t``, render into the next
+frame vs the next RGB-D; on from ``dynamics_start_step``) train the policy's encoders.
+
+Ablations (``world_model``, the paper's Adroit table): ``"none"`` (DP3 + global encoder), ``"rgb"`` (3D loss,
+RGB only), ``"rgbd"`` (3D loss, RGB + depth), ``"rgbd_dynamics"`` (full DP4).
+
+    policy, loss = make_dp4_agent(DP4Config.quick(), shapes, action_dim, get_task("adroit/hammer").workspace_box)
+    policy.fit_normalizers(demos.data)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from torch import nn
+
+from agents.diffusion_policy import DiffusionPolicy
+from agents.dp3 import DP3Config, obs_shapes
+from agents.losses.composite import AuxiliaryLoss, CompositeLoss
+from agents.losses.diffusion_loss import DiffusionLoss
+from agents.networks.conditional_unet1d import ConditionalUnet1D
+from agents.normalizer import MinMaxNormalizer
+from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
+from encoders.point_cloud import PointCloudEncoder
+from encoders.state import StateEncoder
+from world_models.deformation import DeformationMLP
+from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
+from world_models.gaussian_regressor import GaussianRegressor
+
+WORLD_MODELS = ("none", "rgb", "rgbd", "rgbd_dynamics")
+NEVER = 2**62  # "dynamics_start_step" of the ablations without dynamics
+
+
+@dataclass
+class DP4Config(DP3Config):
+    """DP4 settings: DP3's fields plus the global encoder, the world model and its loss weights."""
+
+    voxel_resolution: int = 20            # voxels per axis of the global grid (paper: 100)
+    voxel_width: int = 16                 # stem channels of the 3D CNN
+    voxel_feature_dim: int = 32           # channels of the feature volume sampled by the Gaussian regressor
+    voxel_out_dim: int = 64               # pooled global feature in the policy's condition
+    voxel_use_rgb: bool = True
+    regressor_hidden_dim: int = 128
+    regressor_layers: int = 3
+    deformation_hidden_dim: int = 128
+    deformation_layers: int = 3
+    world_model: Literal["none", "rgb", "rgbd", "rgbd_dynamics"] = "rgbd_dynamics"
+    lambda_rgb: float = 1.0
+    lambda_depth: float = 1.0
+    lambda_3d: float = 0.1
+    lambda_4d: float = 0.1
+    world_model_weight: float = 1.0       # AuxiliaryLoss weight on top of the lambdas
+    dynamics_start_step: int = 500        # the 4D loss is off before this step (paper: 500)
+    render_subbatch: int | None = 8       # samples rendered per step (None = the whole batch)
+    render_size: tuple[int, int] | None = (64, 64)  # render (and supervision) resolution; None = native
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.world_model not in WORLD_MODELS:
+            raise ValueError(f"world_model must be one of {WORLD_MODELS}, got {self.world_model!r}")
+        if self.point_features_key is not None:
+            raise ValueError("DP4 writes its own per-point features under ('dp4', ...): leave point_features_key None")
+        for name in ("voxel_resolution", "voxel_width", "voxel_feature_dim", "voxel_out_dim", "regressor_hidden_dim",
+                     "regressor_layers", "deformation_hidden_dim", "deformation_layers"):
+            if getattr(self, name) < (2 if name == "voxel_resolution" else 1):
+                raise ValueError(f"{name} must be positive (voxel_resolution >= 2), got {getattr(self, name)}")
+        for name in ("lambda_rgb", "lambda_depth", "lambda_3d", "lambda_4d", "world_model_weight"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.dynamics_start_step < 0:
+            raise ValueError(f"dynamics_start_step must be >= 0, got {self.dynamics_start_step}")
+        if self.render_subbatch is not None and self.render_subbatch < 1:
+            raise ValueError(f"render_subbatch must be >= 1 or None, got {self.render_subbatch}")
+        if self.render_size is not None:
+            self.render_size = tuple(int(s) for s in self.render_size)
+            if len(self.render_size) != 2 or min(self.render_size) < 4:
+                raise ValueError(f"render_size must be (h, w) with both >= 4 or None, got {self.render_size}")
+
+    @classmethod
+    def paper(cls, **overrides) -> DP4Config:
+        """The paper's settings: DP3's Adroit UNet (512/1024/2048), horizon 4, To 2, Ta 3, DDIM 10 of 100.
+
+        The paper's global grid is 100^3; we use 64^3 (a 100^3 grid costs ~4 s fwd+bwd at batch 8 on a CPU and
+        ~16x the memory of 40^3 on a GPU; pass ``voxel_resolution=100`` for the paper's). Render 84 px (the
+        observation size), 8 rendered samples per step of a batch of 32 (see the recipes' ``paper`` presets).
+        """
+        return replace(cls(voxel_resolution=64, render_subbatch=8, render_size=None), **overrides)
+
+    @classmethod
+    def quick(cls, **overrides) -> DP4Config:
+        """CPU minutes: DP3's small UNet (128/256/384, one block per level), 16^3 grid, 4 renders of 32x32 per step,
+        dynamics after 150 steps, smaller world-model MLPs."""
+        return replace(
+            cls(down_dims=(128, 256, 384), blocks_per_level=1, voxel_resolution=16, voxel_width=8,
+                voxel_feature_dim=16, voxel_out_dim=64, regressor_hidden_dim=64, regressor_layers=2,
+                deformation_hidden_dim=64, deformation_layers=2, render_subbatch=4, render_size=(32, 32),
+                dynamics_start_step=150),
+            **overrides,
+        )
+
+
+class DP4Loss(CompositeLoss):
+    """:class:`CompositeLoss` that also passes ``set_step`` on to every auxiliary loss that has one (the world
+    model's dynamics schedule then follows the trainer's step exactly, also after a resume)."""
+
+    def set_step(self, step: int) -> None:
+        super().set_step(step)
+        for aux in self.auxiliaries:
+            if hasattr(aux.loss_module, "set_step"):
+                aux.loss_module.set_step(step)
+
+    @property
+    def world_model(self) -> DynamicGaussianWorldModelLoss | None:
+        """The DGWM loss, or None for the ``"none"`` ablation."""
+        for aux in self.auxiliaries:
+            if isinstance(aux.loss_module, DynamicGaussianWorldModelLoss):
+                return aux.loss_module
+        return None
+
+
+def world_model_keys(cfg: DP4Config) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """``(extra obs keys, next_obs keys)`` the world model reads (both empty for ``world_model="none"``)."""
+    if cfg.world_model == "none":
+        return (), ()
+    rgbd = ("pixels", "depth", "intrinsics", "extrinsics")
+    return rgbd, rgbd
+
+
+def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
+                   task_box: tuple[Sequence[float], Sequence[float]],
+                   batch_dims: int = 0) -> tuple[DiffusionPolicy, DP4Loss]:
+    """Build a DP4 policy and its loss.
+
+    Args:
+        cfg: :class:`DP4Config`.
+        obs_spec_or_shapes: ``env.observation_spec`` or ``{"point_cloud": (N, 6), "agent_pos": (S,), ...}``;
+            the cloud must have rgb (``[N, 6]``) when ``voxel_use_rgb`` or the world model is on.
+        action_dim: A.
+        task_box: ``(workspace_min, workspace_max)`` of the task (``get_task(name).workspace_box``), the crop box
+            that bounds the voxel grid and the Gaussians.
+        batch_dims: env batch dims to drop from a spec.
+    Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``.
+    """
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key], batch_dims)
+    pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
+    channels = 6 if cfg.use_pc_color else 3
+    needs_rgb = cfg.voxel_use_rgb or cfg.world_model != "none"
+    if len(pc_shape) != 2 or pc_shape[1] < max(channels, 6 if needs_rgb else 3):
+        raise ValueError(f"point cloud shape must be (N, 6) (xyz + rgb, make_env(point_cloud_rgb=True)) for DP4 "
+                         f"with voxel_use_rgb or a world model, got {pc_shape}")
+    box_min, box_max = (tuple(float(v) for v in b) for b in task_box)
+    norm_dims = {cfg.state_key: state_shape[-1]}
+    if cfg.normalize_point_cloud:
+        norm_dims[cfg.point_cloud_key] = 3
+    local = PointCloudEncoder(channels, cfg.pc_out_dim, cfg.pc_hidden_dims, cfg.sparse_point_backward)
+    glob = GlobalVoxelEncoder(box_min, box_max, cfg.voxel_resolution, cfg.voxel_use_rgb, cfg.voxel_width,
+                              cfg.voxel_feature_dim, cfg.voxel_out_dim)
+    encoder = DP4ObservationEncoder(
+        {cfg.point_cloud_key: local, cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims)},
+        glob, shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
+        point_cloud_key=cfg.point_cloud_key, world_model_features=cfg.world_model != "none",
+    )
+    net = ConditionalUnet1D(
+        action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
+        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,
+    )
+    policy = DiffusionPolicy(
+        encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
+        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
+        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
+    )
+    diffusion = DiffusionLoss(policy)
+    diffusion.set_keys(point_features="dp4")  # the encoder's ("dp4", ...) TensorDict lands at batch["dp4"]
+    auxiliaries: list[AuxiliaryLoss] = []
+    if cfg.world_model != "none":
+        auxiliaries.append(AuxiliaryLoss(make_world_model_loss(cfg, local, glob, action_dim, (box_min, box_max)),
+                                         weight=cfg.world_model_weight))
+    return policy, DP4Loss(diffusion, auxiliaries)
+
+
+def make_world_model_loss(cfg: DP4Config, local: nn.Module, glob: GlobalVoxelEncoder, action_dim: int,
+                          box: tuple[Sequence[float], Sequence[float]]) -> DynamicGaussianWorldModelLoss:
+    """The DGWM loss of an ablation mode, on the policy's own local (point) and global (voxel) encoders."""
+    regressor = GaussianRegressor(local.point_dim, glob.feature_dim, box[0], box[1],
+                                  hidden_dim=cfg.regressor_hidden_dim, num_layers=cfg.regressor_layers)
+    deformation = DeformationMLP(regressor.hidden_dim, action_dim, box[0], box[1],
+                                 hidden_dim=cfg.deformation_hidden_dim, num_layers=cfg.deformation_layers)
+    dynamics = cfg.world_model == "rgbd_dynamics"
+    return DynamicGaussianWorldModelLoss(
+        regressor, deformation, local, glob,
+        lambda_rgb=cfg.lambda_rgb, lambda_depth=0.0 if cfg.world_model == "rgb" else cfg.lambda_depth,
+        lambda_3d=cfg.lambda_3d, lambda_4d=cfg.lambda_4d if dynamics else 0.0,
+        dynamics_start_step=cfg.dynamics_start_step if dynamics else NEVER,
+        render_subbatch=cfg.render_subbatch, render_size=cfg.render_size,
+    )
+
+
+__all__ = ["DP4Config", "DP4Loss", "WORLD_MODELS", "make_dp4_agent", "make_world_model_loss", "world_model_keys"]

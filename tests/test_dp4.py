@@ -1,0 +1,220 @@
+"""DP4 agent: policy/loss keys and shapes (all ablations), gradients into the encoders, the dynamics schedule,
+inference without the world model, and an end-to-end smoke run of the Adroit recipe (slow)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from agents.dp4 import WORLD_MODELS, DP4Config, DP4Loss, make_dp4_agent
+from envs.tasks import get_task
+
+torch.set_num_threads(1)
+
+TASK = "adroit/hammer"
+H = W = 24
+N = 96
+TO, TP = 2, 4
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Five consecutive real observations (random actions) of the hammer env at a tiny size."""
+    from envs import make_env
+
+    env = make_env(TASK, image_size=(H, W), num_points=N, seed=0)
+    try:
+        td = env.reset()
+        out = [td.exclude("next", "action").clone()]
+        for _ in range(4):
+            td = env.rand_step(td)
+            td = td["next"]
+            out.append(td.clone())
+    finally:
+        env.close()
+    keys = ("agent_pos", "point_cloud", "pixels", "depth", "intrinsics", "extrinsics")
+    return {k: torch.stack([f[k] for f in out]) for k in keys}
+
+
+def make_batch(frames, batch_size: int = 3, action_dim: int = 26) -> TensorDict:
+    """Windows starting at frames 0, 1, 2: obs (To=2 frames), next obs = the frame after the last obs."""
+    starts = torch.arange(batch_size) % 3
+    obs = {k: torch.stack([v[s:s + TO] for s in starts]) for k, v in frames.items()}
+    nxt = {k: torch.stack([v[s + TO] for s in starts]) for k, v in frames.items() if k != "agent_pos"}
+    g = torch.Generator().manual_seed(0)
+    return TensorDict(
+        {
+            "obs": TensorDict(obs, batch_size=[batch_size]),
+            "next_obs": TensorDict(nxt, batch_size=[batch_size]),
+            "action": torch.rand(batch_size, TP, action_dim, generator=g) * 2 - 1,
+            "action_is_pad": torch.zeros(batch_size, TP, dtype=torch.bool),
+            "next_is_pad": torch.zeros(batch_size, dtype=torch.bool),
+        },
+        batch_size=[batch_size],
+    )
+
+
+def tiny_cfg(**overrides) -> DP4Config:
+    base = dict(down_dims=(16, 32), blocks_per_level=1, diffusion_step_embed_dim=16, pc_hidden_dims=(16, 32),
+                pc_out_dim=16, state_hidden_dims=(16,), voxel_resolution=6, voxel_width=4, voxel_feature_dim=8,
+                voxel_out_dim=16, regressor_hidden_dim=16, regressor_layers=1, deformation_hidden_dim=16,
+                deformation_layers=1, render_subbatch=2, render_size=(12, 12), dynamics_start_step=3,
+                num_inference_steps=2, n_groups=4)
+    base.update(overrides)
+    return DP4Config.quick(**base)
+
+
+def build(cfg, frames):
+    shapes = {k: tuple(v.shape[1:]) for k, v in frames.items()}
+    policy, loss = make_dp4_agent(cfg, shapes, 26, get_task(TASK).workspace_box)
+    policy.fit_normalizers({"agent_pos": frames["agent_pos"], "point_cloud": frames["point_cloud"],
+                           "action": torch.rand(10, 26) * 2 - 1})
+    return policy, loss
+
+
+@pytest.mark.parametrize("mode", WORLD_MODELS)
+def test_policy_and_loss_keys_and_shapes(frames, mode):
+    torch.manual_seed(0)
+    cfg = tiny_cfg(world_model=mode)
+    policy, loss = build(cfg, frames)
+    assert isinstance(loss, DP4Loss)
+    assert (loss.world_model is None) == (mode == "none")
+    enc = policy.obs_encoder
+    assert enc.out_dim == TO * (cfg.pc_out_dim + 16 + cfg.voxel_out_dim)
+    batch = make_batch(frames)
+    loss.train()
+    loss.set_step(10)  # past dynamics_start_step
+    out = loss(batch)
+    keys = {k for k in out.keys() if k.startswith("loss_")}
+    if mode == "none":
+        assert keys == {"loss_diffusion"}
+        assert "dp4" not in batch.keys()
+    else:
+        assert keys == {"loss_diffusion", "loss_gaussian_rgb", "loss_gaussian_depth", "loss_dynamics_rgb",
+                        "loss_dynamics_depth"}
+        assert batch["dp4", "point_features"].shape == (3, N, cfg.pc_hidden_dims[-1])
+        r = cfg.voxel_resolution
+        assert batch["dp4", "global_volume"].shape == (3, cfg.voxel_feature_dim, r, r, r)
+        assert out["loss_gaussian_rgb"] > 0
+        assert (out["loss_gaussian_depth"] > 0) == (mode != "rgb")
+        assert (out["loss_dynamics_rgb"] > 0) == (mode == "rgbd_dynamics")
+    assert batch["condition"].shape == (3, enc.out_dim)
+    policy.eval()
+    action = policy.predict_action(batch["obs"], generator=torch.Generator().manual_seed(0))
+    assert action.shape == (3, TP, 26)
+    assert torch.isfinite(action).all()
+
+
+def test_world_model_gradients_reach_point_and_voxel_encoders(frames):
+    torch.manual_seed(0)
+    policy, loss = build(tiny_cfg(), frames)
+    loss.train()
+    loss.set_step(10)
+    out = loss(make_batch(frames))
+    wm = out["loss_gaussian_rgb"] + out["loss_gaussian_depth"] + out["loss_dynamics_rgb"] + out["loss_dynamics_depth"]
+    wm.backward()
+    enc = policy.obs_encoder
+    point_grad = enc.local_encoder.point_mlp[0].weight.grad
+    # the volume's upsampling head is used only by the world model: its gradient comes from the world model alone
+    up_grad = enc.global_encoder.up[-1].weight.grad
+    stem_grad = enc.global_encoder.stem[0][0].weight.grad
+    assert point_grad is not None and point_grad.abs().sum() > 0
+    assert up_grad is not None and up_grad.abs().sum() > 0
+    assert stem_grad is not None and stem_grad.abs().sum() > 0
+    # ...and the policy's UNet got none from the world-model terms
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.noise_net.parameters())
+
+
+def test_dynamics_off_before_start_step_and_on_after(frames):
+    torch.manual_seed(0)
+    policy, loss = build(tiny_cfg(dynamics_start_step=3), frames)
+    loss.train()
+    batch = make_batch(frames)
+    loss.set_step(2)
+    before = loss(batch.clone())
+    assert before["loss_dynamics_rgb"] == 0 and before["loss_dynamics_depth"] == 0
+    assert before["dynamics_active"] == 0
+    assert before["loss_gaussian_rgb"] > 0
+    loss.set_step(3)  # DP4Loss passes the trainer's step on to the world model
+    after = loss(batch.clone())
+    assert after["dynamics_active"] == 1
+    assert after["loss_dynamics_rgb"] > 0 and after["loss_dynamics_depth"] > 0
+
+
+def test_inference_never_touches_the_world_model(frames):
+    torch.manual_seed(0)
+    policy, loss = build(tiny_cfg(), frames)
+    wm = loss.world_model
+    called = []
+    hooks = [m.register_forward_hook(lambda *a, name=name: called.append(name))
+             for name, m in (("regressor", wm.regressor), ("deformation", wm.deformation),
+                             ("volume_head", policy.obs_encoder.global_encoder.up))]
+    obs = make_batch(frames)["obs"]
+    policy.eval()
+    a1 = policy.predict_action(obs, generator=torch.Generator().manual_seed(1))
+    assert called == []
+    # the policy owns no world-model module: deleting the loss changes nothing
+    del loss, wm
+    a2 = policy.predict_action(obs, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a1, a2)
+    names = {n.split(".")[0] for n, _ in policy.named_modules() if n}
+    assert not names & {"regressor", "deformation"}
+    for h in hooks:
+        h.remove()
+
+
+def test_render_preview_from_policy_features(frames):
+    from recipes.dp4_adroit import world_model_preview
+
+    torch.manual_seed(0)
+    policy, loss = build(tiny_cfg(), frames)
+    grid = world_model_preview(policy, loss, make_batch(frames), max_samples=2)
+    assert grid.dtype.name == "uint8" and grid.shape == (2 * 12, 8 * 12, 3)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="world_model"):
+        DP4Config(world_model="rgbd4")
+    with pytest.raises(ValueError, match="render_subbatch"):
+        DP4Config(render_subbatch=0)
+    with pytest.raises(ValueError, match="point_features_key"):
+        DP4Config(point_features_key="point_features")
+    with pytest.raises(ValueError, match="horizon"):
+        DP4Config(horizon=6)
+    paper = DP4Config.paper()
+    assert (paper.horizon, paper.n_obs_steps, paper.n_action_steps) == (4, 2, 3)
+    assert (paper.num_train_timesteps, paper.num_inference_steps) == (100, 10)
+
+
+def test_point_cloud_without_rgb_is_refused():
+    with pytest.raises(ValueError, match="xyz \\+ rgb"):
+        make_dp4_agent(tiny_cfg(), {"point_cloud": (N, 3), "agent_pos": (26,)}, 26, get_task(TASK).workspace_box)
+
+
+@pytest.mark.slow
+def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
+    """2 demos, 6 train steps (dynamics from step 3), 1 eval episode, tiny images; writes the preview PNG."""
+    from recipes import dp4_adroit
+
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+    run_dir = tmp_path / "run"
+    summary = dp4_adroit.main([
+        "--task", "hammer", "--run_dir", str(run_dir),
+        "--data.num_demos", "2", "--data.image_size", "32", "32", "--data.num_points", "128",
+        "--train.steps", "6", "--train.batch_size", "4", "--train.warmup_steps", "1", "--train.eval_every", "6",
+        "--train.checkpoint_every", "6", "--train.log_every", "2", "--train.progress_bar", "False",
+        "--eval.episodes", "1", "--eval.max_steps", "12", "--eval.save_video", "False", "--eval.best_k", "1",
+        "--model.down_dims", "32", "64", "--model.voxel_resolution", "8", "--model.render_size", "16", "16",
+        "--model.render_subbatch", "2", "--model.dynamics_start_step", "3", "--wandb.mode", "disabled",
+    ])
+    preview = run_dir / "world_model_preview.png"
+    assert preview.is_file() and preview.stat().st_size > 0
+    assert (run_dir / "evals.jsonl").is_file()
+    assert summary["runs"] or summary
+    metrics = (run_dir / "metrics.jsonl").read_text()
+    assert "loss_gaussian_rgb" in metrics and "loss_dynamics_rgb" in metrics
