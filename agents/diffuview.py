@@ -1,0 +1,343 @@
+"""DiffuView agent (stage 2): pretrained multi-view UNet encoder -> FiLM Q-Former -> noise-routed MoE diffusion head.
+
+Wiring (one policy step, ``To`` frames of ONE deployed camera)::
+
+    ("obs", pixels|depth|intrinsics|extrinsics) [B, To, ...]
+        --DiffuViewUNetEncoder (one UNet pass per frame, no denoising loop; frozen by default)-->
+        multi-scale up-block features --FiLMQFormer (FiLM from the instruction embedding)--> [B, To, K, D]
+    ("obs", agent_pos) [B, To, S] --min-max--> MLP --> one more token per frame               [B, To, 1, D]
+    condition = concat(flatten(tokens [B, To, K+1, D]), instruction_emb [text_dim])
+        --DiffusionPolicy(noise_net=MoETransformerNoiseNet via FlatConditionMoENet)--> action chunk [B, Tp, A]
+
+The instruction embedding (MiniLM by default; the paper uses CLIP's EoT token, not available offline) is computed
+ONCE when the agent is built, from ``env.instruction`` / the task's instruction, and stored as a buffer of the
+condition encoder: it travels with the checkpoint, so evaluating or restoring a policy needs no text model.
+
+Why a condition encoder of our own (:class:`DiffuViewConditionEncoder`) instead of ``encoders.observation.
+ObservationEncoder``: that one encodes each observation key separately and concatenates per-key features, while
+DiffuView must see pixels, depth and both camera matrices *together* (the UNet conditions on RGB-D + Plücker rays)
+and must inject the instruction before the tokens exist (FiLM inside the Q-Former). It keeps the interface that
+``DiffusionPolicy``, ``DiffusionLoss``, ``RecedingHorizonPolicy`` and ``run_imitation`` rely on: ``obs_keys``,
+``n_obs_steps``, ``normalizer`` (with ``fit``), ``out_dim`` and ``encode(obs) -> (condition [B, out_dim], None)``.
+
+Loss: ``CompositeLoss(DiffusionLoss(policy), [AuxiliaryLoss(MoEBalanceLoss(net), moe_balance_weight)])`` -> the
+trainer sums ``loss_diffusion`` and ``loss_moe_balance`` (Switch-style balance, 1 = balanced, read from the noise
+network's ``last_aux`` of the forward pass the diffusion loss just ran).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+
+from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.losses.composite import AuxiliaryLoss, CompositeLoss
+from agents.losses.diffusion_loss import DiffusionLoss
+from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet
+from agents.normalizer import MinMaxNormalizer
+from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
+from encoders.diffuview.observation import DiffuViewObservationEncoder
+from encoders.diffuview.qformer import FiLMQFormer
+from encoders.diffuview.unet_encoder import DiffuViewUNetEncoder
+
+__all__ = [
+    "PRETRAIN_AGENT",
+    "DiffuViewConditionEncoder",
+    "DiffuViewConfig",
+    "MoEBalanceLoss",
+    "instruction_embedding",
+    "load_pretrained_backbone",
+    "make_diffuview_agent",
+    "pretrained_backbone_config",
+]
+
+log = logging.getLogger(__name__)
+
+PRETRAIN_AGENT = "diffuview_pretrain"
+"""agent name of stage-1 runs (``recipes/diffuview_pretrain.py``); checked when loading their weights."""
+CAMERA_KEYS = ("pixels", "depth", "intrinsics", "extrinsics")
+TEXT_ENCODERS = ("minilm", "hash")
+
+
+@dataclass
+class DiffuViewConfig:
+    """DiffuView policy settings. ``paper()``: 8 blocks, width 768, To 2, chunk 10, DDIM 10; ``quick()``: CPU.
+
+    Ablation flags: ``use_plucker`` (must match how the backbone was pretrained), ``use_film`` (Q-Former FiLM),
+    ``moe_top_k`` (1 or 2 of ``num_experts``), ``pretrained`` (a stage-1 run dir; None = backbone from scratch,
+    the "without pretraining" ablation), ``freeze_encoder`` (False fine-tunes the UNet; None = frozen iff pretrained).
+    """
+
+    horizon: int = 10                     # Tp: chunk of predicted actions
+    n_obs_steps: int = 2                  # To
+    n_action_steps: int = 8               # Ta: executed per chunk
+    backbone: MultiViewModelConfig = field(default_factory=MultiViewModelConfig)
+    pretrained: str | None = None
+    """stage-1 run dir (or checkpoint dir) whose EMA weights initialise the UNet; None = random init."""
+    freeze_encoder: bool | None = None
+    """None = frozen when ``pretrained`` is given, trained with the policy when the backbone starts from scratch."""
+    encoder_timestep: int = 10
+    use_target_slot: bool = False
+    use_plucker: bool = True
+    use_film: bool = True
+    text_encoder: str = "minilm"
+    """``minilm`` (offline MiniLM, 384-d) or ``hash`` (no semantics; tests and smoke runs only)."""
+    text_dim: int = 384
+    use_state: bool = True
+    """add one ``agent_pos`` token per frame."""
+    state_key: str = "agent_pos"
+    num_queries: int = 16
+    qformer_dim: int = 128
+    qformer_layers: int = 2
+    qformer_heads: int = 4
+    width: int = 768
+    depth: int = 8
+    num_heads: int = 12
+    num_experts: int = 4
+    moe_top_k: int = 2
+    causal: bool = True
+    moe_balance_weight: float = 0.01
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    prediction_type: str = "epsilon"
+    beta_schedule: str = "squaredcos_cap_v2"
+    clip_sample: bool = True
+
+    def __post_init__(self):
+        if isinstance(self.backbone, Mapping):
+            self.backbone = MultiViewModelConfig(**self.backbone)
+        if self.backbone.use_plucker != self.use_plucker:
+            self.backbone = replace(self.backbone, use_plucker=self.use_plucker)
+        if not (1 <= self.n_obs_steps and 1 <= self.n_action_steps
+                and self.n_obs_steps - 1 + self.n_action_steps <= self.horizon):
+            raise ValueError(f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={self.n_obs_steps}, "
+                             f"Ta={self.n_action_steps}, Tp={self.horizon}")
+        if self.moe_top_k not in (1, 2) or self.moe_top_k > self.num_experts:
+            raise ValueError(f"moe_top_k must be 1 or 2 (<= num_experts={self.num_experts}), got {self.moe_top_k}")
+        if self.text_encoder not in TEXT_ENCODERS:
+            raise ValueError(f"text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}")
+        if self.prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
+        if self.width % self.num_heads:
+            raise ValueError(f"width ({self.width}) must be divisible by num_heads ({self.num_heads})")
+        if self.qformer_dim % 4 or self.qformer_dim % self.qformer_heads:
+            raise ValueError(f"qformer_dim ({self.qformer_dim}) must be divisible by 4 and by qformer_heads "
+                             f"({self.qformer_heads})")
+        if not 0 <= self.encoder_timestep < self.backbone.num_train_timesteps:
+            raise ValueError(f"encoder_timestep must be in [0, {self.backbone.num_train_timesteps}), got "
+                             f"{self.encoder_timestep}")
+        if self.moe_balance_weight < 0:
+            raise ValueError(f"moe_balance_weight must be >= 0, got {self.moe_balance_weight}")
+        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
+            raise ValueError("need 1 <= num_inference_steps <= num_train_timesteps")
+
+    @classmethod
+    def paper(cls, **overrides) -> DiffuViewConfig:
+        """The paper's policy: 8 MoE blocks of width 768, 4 experts top-2, To 2, chunk 10, DDIM 10, epsilon."""
+        base = dict(backbone=MultiViewModelConfig.paper(), num_queries=32, qformer_dim=384, qformer_heads=8)
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def quick(cls, **overrides) -> DiffuViewConfig:
+        """CPU: 32x32 backbone, Q-Former 16 x 128, 4 MoE blocks of width 128, chunk 8 (Ta 6), x0 prediction
+        (learns faster in short runs, as for DP3)."""
+        base = dict(horizon=8, n_obs_steps=2, n_action_steps=6, width=128, depth=4, num_heads=4,
+                    prediction_type="sample")
+        base.update(overrides)
+        return cls(**base)
+
+
+# --------------------------------------------------------------------------------------------- pretrained backbone
+def _run_config(path: str | Path) -> tuple[Path, dict]:
+    path = Path(path)
+    for candidate in (path / "config.json", path.parent.parent / "config.json"):  # run dir or its checkpoint
+        if candidate.is_file():
+            return candidate.parent, json.loads(candidate.read_text())
+    meta = path / "meta.json"
+    if meta.is_file():
+        data = json.loads(meta.read_text()).get("config")
+        if isinstance(data, Mapping):
+            return path, dict(data)
+    raise FileNotFoundError(f"no stage-1 config.json found for pretrained={str(path)!r} (expected a run dir of "
+                            "recipes/diffuview_pretrain.py or one of its checkpoints/step_* dirs)")
+
+
+def pretrained_backbone_config(path: str | Path) -> MultiViewModelConfig:
+    """The ``MultiViewModelConfig`` a stage-1 run was trained with (its ``config.json`` field ``model``)."""
+    _, data = _run_config(path)
+    if "model" not in data or not isinstance(data["model"], Mapping):
+        raise ValueError(f"the config of {path} has no 'model' section: is it a diffuview_pretrain run?")
+    return MultiViewModelConfig(**data["model"])
+
+
+def load_pretrained_backbone(path: str | Path, expected: MultiViewModelConfig):
+    """Build the stage-1 ``MultiViewDiffusion`` and load its EMA weights; a different architecture is a
+    ``ValueError`` naming the fields (set ``backbone`` from :func:`pretrained_backbone_config`)."""
+    from agents.training.checkpoint import load_weights
+
+    saved = pretrained_backbone_config(path)
+    diff = {f.name: (getattr(saved, f.name), getattr(expected, f.name))
+            for f in dataclasses.fields(saved) if getattr(saved, f.name) != getattr(expected, f.name)}
+    if diff:
+        lines = ", ".join(f"{k}: {a!r} in the pretrained run, {b!r} now" for k, (a, b) in diff.items())
+        raise ValueError(f"pretrained backbone {path} differs from model.backbone ({lines}); the DiffuView recipe "
+                         "copies it automatically; an ablation (e.g. use_plucker=False) needs its own pretraining")
+    model = saved.build()
+    load_weights(path, model, which="ema", agent=PRETRAIN_AGENT)
+    return model
+
+
+# --------------------------------------------------------------------------------------------- condition encoder
+def instruction_embedding(instruction: str, kind: str = "minilm") -> torch.Tensor:
+    """``[text_dim]`` embedding of one instruction (offline MiniLM, or the test-only hash encoder)."""
+    from encoders.diffuview.text import make_text_encoder
+
+    return make_text_encoder(kind).encode(instruction)[0]
+
+
+class DiffuViewConditionEncoder(nn.Module):
+    """``encode({pixels, depth, intrinsics, extrinsics[, agent_pos]: [B, To, ...]}) -> ([B, out_dim], None)``.
+
+    ``tokens(obs) -> [B, To, K (+1 with state), D]``; the condition is the flattened tokens followed by the stored
+    instruction embedding (``FlatConditionMoENet`` splits it back). ``pixels`` uint8 ``[B, To, H, W, 3]`` of one
+    camera; depth beyond ``max_depth`` is treated as invalid.
+    """
+
+    def __init__(self, observation: DiffuViewObservationEncoder, n_obs_steps: int, instruction_emb: torch.Tensor,
+                 use_film: bool, state_dim: int | None, max_depth: float, state_key: str = "agent_pos"):
+        super().__init__()
+        self.observation = observation
+        self.n_obs_steps = n_obs_steps
+        self.use_film = use_film
+        self.max_depth = float(max_depth)
+        self.state_key = state_key
+        self.token_dim = observation.qformer.dim
+        self.register_buffer("instruction_emb", instruction_emb.detach().float().reshape(-1).clone())
+        self.text_dim = int(self.instruction_emb.numel())
+        self.obs_keys = list(CAMERA_KEYS) + ([state_key] if state_dim else [])
+        self.normalizer = MinMaxNormalizer({state_key: state_dim} if state_dim else {})
+        self.state_proj = (nn.Sequential(nn.Linear(state_dim, self.token_dim), nn.SiLU(),
+                                         nn.Linear(self.token_dim, self.token_dim)) if state_dim else None)
+        self.tokens_per_step = observation.qformer.num_queries + (1 if state_dim else 0)
+        self.out_dim = n_obs_steps * self.tokens_per_step * self.token_dim + self.text_dim
+
+    def tokens(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        missing = [k for k in self.obs_keys if k not in obs.keys()]
+        if missing:
+            raise KeyError(f"DiffuView observation needs {self.obs_keys}; missing {missing}")
+        depth = obs["depth"]
+        if depth.dim() != 4 or depth.shape[1] != self.n_obs_steps:
+            raise ValueError(f"depth must be [B, To={self.n_obs_steps}, H, W] (one camera), got {tuple(depth.shape)}")
+        b = depth.shape[0]
+        text = self.instruction_emb.unsqueeze(0).expand(b, -1) if self.use_film else None
+        tokens = self.observation(obs["pixels"], clip_depth(depth, self.max_depth), obs["intrinsics"].float(),
+                                  obs["extrinsics"].float(), text)
+        if self.state_proj is not None:
+            state = self.normalizer.normalize(self.state_key, obs[self.state_key].float())
+            tokens = torch.cat([tokens, self.state_proj(state).unsqueeze(2)], dim=2)
+        return tokens
+
+    def encode(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, None]:
+        tokens = self.tokens(obs)
+        lang = self.instruction_emb.to(tokens.dtype).unsqueeze(0).expand(tokens.shape[0], -1)
+        return torch.cat([tokens.flatten(1), lang], dim=1), None
+
+    def forward(self, obs: TensorDictBase | Mapping) -> torch.Tensor:
+        return self.encode(obs)[0]
+
+
+class _MoEHead(FlatConditionMoENet):
+    """``FlatConditionMoENet`` plus the ``plan_conditioning`` hook ``DiffusionPolicy.sample`` calls on noise nets
+    that have ``reuse_kernels``: the MoE head has nothing to plan (its routing is memoised by ``reuse_kernels``)."""
+
+    def plan_conditioning(self, timesteps, condition) -> None:
+        return None
+
+
+class MoEBalanceLoss(nn.Module):
+    """``loss_moe_balance``: the noise network's Switch balance term from its last (training) forward pass.
+
+    Runs after ``DiffusionLoss`` in a ``CompositeLoss`` (same batch), which just called the network with
+    gradients, so ``net.last_aux["moe_balance"]`` belongs to this batch and back-propagates into the routers.
+    """
+
+    def __init__(self, net: MoETransformerNoiseNet):
+        super().__init__()
+        self.net = net
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        balance = self.net.last_aux.get("moe_balance")
+        if balance is None:
+            raise RuntimeError("the MoE noise network has not run yet: MoEBalanceLoss must follow DiffusionLoss")
+        return TensorDict({"loss_moe_balance": balance, "moe_balance": balance.detach()}, batch_size=[])
+
+
+# --------------------------------------------------------------------------------------------- builder
+def make_diffuview_agent(cfg: DiffuViewConfig, shapes: Mapping[str, tuple[int, ...]], action_dim: int,
+                         instruction: str | torch.Tensor | None) -> tuple[DiffusionPolicy, CompositeLoss]:
+    """Build the DiffuView policy and its loss.
+
+    Args:
+        cfg: the settings; ``cfg.pretrained`` loads a stage-1 backbone, None trains it from scratch.
+        shapes: per-step shapes ``{key: shape}``; needs ``pixels [H, W, 3]`` (one camera) and ``agent_pos [S]``
+            when ``use_state``.
+        action_dim: A.
+        instruction: the task's instruction (embedded once here), a precomputed ``[text_dim]`` embedding, or None
+            for a zero placeholder (only when the weights, which include the embedding, are loaded afterwards).
+    Fit the normalisers afterwards: ``policy.fit_normalizers(demos.data)``.
+    """
+    pix = tuple(shapes.get("pixels", ()))
+    if len(pix) != 3 or pix[-1] != 3:
+        raise ValueError(f"DiffuView needs one camera's pixels [H, W, 3], got pixels shape {pix or 'missing'}")
+    state_dim = None
+    if cfg.use_state:
+        if cfg.state_key not in shapes:
+            raise KeyError(f"use_state needs {cfg.state_key!r} in the observations; have {sorted(shapes)}")
+        state_dim = int(tuple(shapes[cfg.state_key])[-1])
+
+    if isinstance(instruction, str):
+        emb = instruction_embedding(instruction, cfg.text_encoder)
+    elif instruction is None:
+        emb = torch.zeros(cfg.text_dim)
+    else:
+        emb = torch.as_tensor(instruction, dtype=torch.float32).reshape(-1)
+    if emb.numel() != cfg.text_dim:
+        raise ValueError(f"instruction embedding has {emb.numel()} dims, model.text_dim is {cfg.text_dim}")
+
+    if cfg.pretrained:
+        backbone = load_pretrained_backbone(cfg.pretrained, cfg.backbone)
+        log.info("DiffuView: UNet backbone loaded from %s", cfg.pretrained)
+    else:
+        backbone = cfg.backbone.build()
+    freeze = bool(cfg.pretrained) if cfg.freeze_encoder is None else cfg.freeze_encoder
+    unet_enc = DiffuViewUNetEncoder(backbone, timestep=cfg.encoder_timestep, use_target_slot=cfg.use_target_slot,
+                                    freeze=freeze)
+    qformer = FiLMQFormer(unet_enc.feature_channels, num_queries=cfg.num_queries, dim=cfg.qformer_dim,
+                          num_layers=cfg.qformer_layers, num_heads=cfg.qformer_heads, text_dim=cfg.text_dim,
+                          use_film=cfg.use_film)
+    encoder = DiffuViewConditionEncoder(
+        DiffuViewObservationEncoder(unet_enc, qformer), cfg.n_obs_steps, emb, cfg.use_film, state_dim,
+        cfg.backbone.max_depth, cfg.state_key,
+    )
+    net = MoETransformerNoiseNet(MoETransformerConfig(
+        action_dim=action_dim, obs_dim=cfg.qformer_dim, lang_dim=cfg.text_dim, horizon=cfg.horizon,
+        n_obs_steps=cfg.n_obs_steps, width=cfg.width, depth=cfg.depth, num_heads=cfg.num_heads,
+        num_experts=cfg.num_experts, top_k=cfg.moe_top_k, causal=cfg.causal,
+    ))
+    head = _MoEHead(net, n_obs_steps=cfg.n_obs_steps, tokens_per_step=encoder.tokens_per_step, with_lang=True)
+    policy = DiffusionPolicy(
+        encoder, head, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
+        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
+        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
+    )
+    loss = CompositeLoss(DiffusionLoss(policy), [AuxiliaryLoss(MoEBalanceLoss(net), cfg.moe_balance_weight)])
+    return policy, loss

@@ -1,0 +1,170 @@
+"""View-shift robustness: evaluate trained runs (DP, DP3, DP4, DiffuView...) with the camera orbited about the
+vertical axis through the workspace centre, and write the success table and plot.
+
+    python recipes/viewshift_eval.py --run_dirs runs/dp3/metaworld_button-press-v3/seed0 \
+        runs/diffuview/metaworld_button-press-v3/seed0 --out_dir runs/viewshift/button-press
+    python recipes/viewshift_eval.py --run_dirs RUN ... --angles 0 30 60 --episodes 10
+
+Each run is rebuilt from its run dir (``agents.restore.restore_policy``: config.json -> recipe -> agent, EMA
+weights) and evaluated by ``agents.evaluation.Evaluator`` (a TorchRL Collector, receding-horizon execution) with
+``EvalConfig(camera_shift_deg=angle)``; every agent meets the same episode seeds at every angle. Outputs in
+``out_dir``: ``viewshift.json``, ``viewshift.md`` (per run and per agent/task mean +- std over seeds) and
+``viewshift.png`` (success vs angle, one line per agent/task).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+
+@dataclass
+class ViewShiftConfig:
+    run_dirs: tuple[str, ...] = ()
+    """trained run dirs (each with config.json and checkpoints/)."""
+    angles: tuple[float, ...] = (0.0, 15.0, 30.0, 45.0, 60.0)
+    """camera azimuth shifts in degrees."""
+    episodes: int = 20
+    n_envs: int = 1
+    parallel: bool = False
+    max_steps: int | None = None
+    """episode length; None = each run's own eval.max_steps."""
+    seed: int = 100_000
+    """base seed of the evaluation episodes (the recipes' default, so angle 0 matches their final evaluation)."""
+    which: str = "ema"
+    """checkpoint weights: ema or model."""
+    save_video: bool = False
+    device: str = "auto"
+    out_dir: str = "runs/viewshift"
+
+    def __post_init__(self) -> None:
+        self.run_dirs = tuple(str(r) for r in self.run_dirs)
+        self.angles = tuple(float(a) for a in self.angles)
+        if not self.run_dirs:
+            raise ValueError("give at least one run dir: --run_dirs RUN [RUN ...]")
+        if not self.angles:
+            raise ValueError("give at least one angle: --angles 0 30 60")
+        if self.which not in ("ema", "model"):
+            raise ValueError(f"which must be 'ema' or 'model', got {self.which!r}")
+        if self.episodes < 1 or self.n_envs < 1 or self.episodes % self.n_envs:
+            raise ValueError(f"episodes ({self.episodes}) must be a positive multiple of n_envs ({self.n_envs})")
+
+
+def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path) -> dict:
+    """Success at every angle for one run: ``{"run_dir", "agent", "task", "seed", "success": {angle: rate}, ...}``."""
+    from agents.evaluation import Evaluator
+    from agents.receding_horizon import RecedingHorizonPolicy
+    from agents.restore import restore_policy
+    from agents.training import EvalConfig, resolve_device
+
+    device = resolve_device(cfg.device)
+    policy, run_cfg, env_factory = restore_policy(run_dir, which=cfg.which, device=device)
+    label = f"{run_cfg.agent}_{run_cfg.task.replace('/', '_')}_seed{run_cfg.train.seed}"
+    max_steps = cfg.max_steps if cfg.max_steps is not None else run_cfg.eval.max_steps
+    record = {"run_dir": str(run_dir), "agent": run_cfg.agent, "task": run_cfg.task, "seed": run_cfg.train.seed,
+              "success": {}, "success_any": {}, "return_mean": {}}
+    for angle in cfg.angles:
+        eval_cfg = EvalConfig(episodes=cfg.episodes, n_envs=cfg.n_envs, parallel=cfg.parallel, max_steps=max_steps,
+                              best_k=1, save_video=cfg.save_video, camera_shift_deg=angle, seed=cfg.seed)
+        evaluator = Evaluator(env_factory, eval_cfg, out_dir=out_dir / label / f"shift_{angle:g}",
+                              policy_factory=RecedingHorizonPolicy.from_policy, device=device)
+        try:
+            with torch.no_grad():
+                result = evaluator(policy)
+        finally:
+            evaluator.close()
+        key = f"{angle:g}"
+        record["success"][key] = result["success_rate"]
+        record["success_any"][key] = result["success_rate_any"]
+        record["return_mean"][key] = result["return_mean"]
+        print(f"[rl4d] {label}: shift {angle:g} deg -> success {result['success_rate']:.2f}")
+    return record
+
+
+def group_runs(records: list[dict], angles) -> list[dict]:
+    """Mean and sample std over seeds per (agent, task)."""
+    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in records:
+        groups[(r["agent"], r["task"])].append(r)
+    out = []
+    for (agent, task), runs in groups.items():
+        mean, std = {}, {}
+        for a in angles:
+            vals = np.array([r["success"][f"{a:g}"] for r in runs], dtype=float)
+            mean[f"{a:g}"] = float(vals.mean())
+            std[f"{a:g}"] = float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
+        avg = float(np.mean(list(mean.values())))
+        out.append({"agent": agent, "task": task, "seeds": len(runs), "mean": mean, "std": std, "average": avg})
+    return out
+
+
+def markdown(records: list[dict], groups: list[dict], angles, episodes: int) -> str:
+    cols = [f"{a:g}°" for a in angles]
+    lines = [f"View-shift success rate ({episodes} episodes per angle; camera orbited about the vertical axis)", "",
+             "| agent | task | seeds | " + " | ".join(cols) + " | average |",
+             "|---|---|---|" + "---|" * (len(cols) + 1)]
+    for g in groups:
+        cells = [f"{g['mean'][f'{a:g}']:.2f} ± {g['std'][f'{a:g}']:.2f}" for a in angles]
+        lines.append(f"| {g['agent']} | {g['task']} | {g['seeds']} | " + " | ".join(cells) + f" | {g['average']:.2f} |")
+    lines += ["", "Per run:", "", "| run | agent | seed | " + " | ".join(cols) + " |",
+              "|---|---|---|" + "---|" * len(cols)]
+    for r in records:
+        cells = [f"{r['success'][f'{a:g}']:.2f}" for a in angles]
+        lines.append(f"| {r['run_dir']} | {r['agent']} | {r['seed']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot(groups: list[dict], angles, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
+    for g in groups:
+        mean = [g["mean"][f"{a:g}"] for a in angles]
+        std = [g["std"][f"{a:g}"] for a in angles]
+        ax.errorbar(angles, mean, yerr=std if g["seeds"] > 1 else None, marker="o", capsize=3,
+                    label=f"{g['agent']} ({g['task'].split('/')[-1]}, {g['seeds']} seed{'s' * (g['seeds'] > 1)})")
+    ax.set_xlabel("camera rotation about the vertical axis (deg)")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_xticks(list(angles))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def main(argv=None) -> dict:
+    from agents.training import parse_config
+
+    cfg = parse_config(ViewShiftConfig, None, argv)
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 1 if not torch.cuda.is_available() else 4)))
+    out_dir = Path(cfg.out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    records = [evaluate_run(r, cfg, out_dir) for r in cfg.run_dirs]
+    groups = group_runs(records, cfg.angles)
+    result = {"angles": list(cfg.angles), "episodes": cfg.episodes, "seed": cfg.seed, "groups": groups,
+              "runs": records}
+    (out_dir / "viewshift.json").write_text(json.dumps(result, indent=2) + "\n")
+    table = markdown(records, groups, cfg.angles, cfg.episodes)
+    (out_dir / "viewshift.md").write_text(table)
+    result["plot"] = str(plot(groups, cfg.angles, out_dir / "viewshift.png"))
+    print(table)
+    print(f"[rl4d] view-shift results in {out_dir}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
