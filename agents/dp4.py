@@ -5,10 +5,10 @@ pooled feature of a 3D CNN over the voxelised cloud (global) condition DP3's Con
 inference costs DP3's plus the voxel encoder's pooled branch.
 
 Loss (training only): ``DP4Loss = CompositeLoss(DiffusionLoss, [AuxiliaryLoss(DynamicGaussianWorldModelLoss)])``.
-The policy encoder hands its per-point features and the current frame's feature volume to the world model through
-``("dp4", ...)`` in the batch (see :mod:`encoders.dp4_observation`), so the world model's 3D loss (render the
-regressed Gaussians into the observed view vs RGB-D) and 4D loss (deform them with ``a_t``, render into the next
-frame vs the next RGB-D; on from ``dynamics_start_step``) train the policy's encoders.
+The world model runs the policy's own local (point) and global (voxel) encoders on its render sub-batch (see
+:mod:`encoders.dp4_observation` for why not through the batch), so its 3D loss (render the regressed Gaussians
+into the observed view vs RGB-D) and 4D loss (deform them with ``a_t``, render into the next frame vs the next
+RGB-D; on from ``dynamics_start_step``) train the policy's encoders.
 
 Ablations (``world_model``, the paper's Adroit table): ``"none"`` (DP3 + global encoder), ``"rgb"`` (3D loss,
 RGB only), ``"rgbd"`` (3D loss, RGB + depth), ``"rgbd_dynamics"`` (full DP4).
@@ -22,8 +22,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Literal
-
-from torch import nn
 
 from agents.diffusion_policy import DiffusionPolicy
 from agents.dp3 import DP3Config, obs_shapes
@@ -51,6 +49,7 @@ class DP4Config(DP3Config):
     voxel_feature_dim: int = 32           # channels of the feature volume sampled by the Gaussian regressor
     voxel_out_dim: int = 64               # pooled global feature in the policy's condition
     voxel_use_rgb: bool = True
+    global_all_frames: bool = False       # a global feature per obs frame (True) or for the current frame only
     regressor_hidden_dim: int = 128
     regressor_layers: int = 3
     deformation_hidden_dim: int = 128
@@ -99,12 +98,13 @@ class DP4Config(DP3Config):
 
     @classmethod
     def quick(cls, **overrides) -> DP4Config:
-        """CPU minutes: DP3's small UNet (128/256/384, one block per level), 16^3 grid, 4 renders of 32x32 per step,
-        dynamics after 150 steps, smaller world-model MLPs."""
+        """CPU minutes: DP3's small UNet (128/256/384, one block per level), a 12^3 grid, 2 renders of 32x32 per
+        step, dynamics after 150 steps, smaller world-model MLPs. A DP4 step then costs ~1.4x DP3's at batch 32
+        (``benchmarks/dp4_step.py``; 3D convolutions are slow on a CPU: a 16^3 grid costs ~1.8x)."""
         return replace(
-            cls(down_dims=(128, 256, 384), blocks_per_level=1, voxel_resolution=16, voxel_width=8,
+            cls(down_dims=(128, 256, 384), blocks_per_level=1, voxel_resolution=12, voxel_width=8,
                 voxel_feature_dim=16, voxel_out_dim=64, regressor_hidden_dim=64, regressor_layers=2,
-                deformation_hidden_dim=64, deformation_layers=2, render_subbatch=4, render_size=(32, 32),
+                deformation_hidden_dim=64, deformation_layers=2, render_subbatch=2, render_size=(32, 32),
                 dynamics_start_step=150),
             **overrides,
         )
@@ -169,7 +169,7 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
     encoder = DP4ObservationEncoder(
         {cfg.point_cloud_key: local, cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims)},
         glob, shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
-        point_cloud_key=cfg.point_cloud_key, world_model_features=cfg.world_model != "none",
+        point_cloud_key=cfg.point_cloud_key, global_all_frames=cfg.global_all_frames,
     )
     net = ConditionalUnet1D(
         action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
@@ -181,17 +181,17 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
         prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
     )
     diffusion = DiffusionLoss(policy)
-    diffusion.set_keys(point_features="dp4")  # the encoder's ("dp4", ...) TensorDict lands at batch["dp4"]
     auxiliaries: list[AuxiliaryLoss] = []
     if cfg.world_model != "none":
-        auxiliaries.append(AuxiliaryLoss(make_world_model_loss(cfg, local, glob, action_dim, (box_min, box_max)),
+        auxiliaries.append(AuxiliaryLoss(make_world_model_loss(cfg, encoder, action_dim, (box_min, box_max)),
                                          weight=cfg.world_model_weight))
     return policy, DP4Loss(diffusion, auxiliaries)
 
 
-def make_world_model_loss(cfg: DP4Config, local: nn.Module, glob: GlobalVoxelEncoder, action_dim: int,
+def make_world_model_loss(cfg: DP4Config, encoder: DP4ObservationEncoder, action_dim: int,
                           box: tuple[Sequence[float], Sequence[float]]) -> DynamicGaussianWorldModelLoss:
     """The DGWM loss of an ablation mode, on the policy's own local (point) and global (voxel) encoders."""
+    local, glob = encoder.point_features(), encoder.global_encoder
     regressor = GaussianRegressor(local.point_dim, glob.feature_dim, box[0], box[1],
                                   hidden_dim=cfg.regressor_hidden_dim, num_layers=cfg.regressor_layers)
     deformation = DeformationMLP(regressor.hidden_dim, action_dim, box[0], box[1],

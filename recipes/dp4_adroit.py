@@ -35,7 +35,7 @@ class DP4AdroitConfig(ImitationConfig):
 
 
 def quick() -> DP4AdroitConfig:
-    """CPU ~30 min: small UNet, 16^3 grid, 4 renders of 32 px per step, 10 demos, 1000 steps at batch 32
+    """CPU ~30 min: small UNet, 12^3 grid, 2 renders of 32 px per step, 10 demos, 1000 steps at batch 32
     (dynamics from step 150), 10 eval episodes."""
     return DP4AdroitConfig(
         model=DP4Config.quick(),
@@ -56,26 +56,15 @@ def paper() -> DP4AdroitConfig:
     )
 
 
-@torch.no_grad()
-def world_model_preview(policy, loss, batch, max_samples: int = 4):
-    """uint8 image grid from the world model on ``batch``, fed by the policy encoder's own features (as in
-    training: the encoder runs in training mode, which only changes *what* it returns, not its values)."""
+def world_model_preview(loss, batch, max_samples: int = 4):
+    """uint8 image grid of the world model on ``batch`` (it runs the policy's encoders it was trained with)."""
     wm = loss.world_model
-    encoder = policy.obs_encoder
-    was_training = encoder.training
-    encoder.train()
-    try:
-        _, extras = encoder.encode({k: batch["obs", k] for k in encoder.obs_keys})
-    finally:
-        encoder.train(was_training)
-    batch = batch.clone(False)
-    batch.set("dp4", extras)
-    wm_training = wm.training
+    was_training = wm.training
     wm.eval()
     try:
         return wm.render_preview(batch, max_samples=max_samples)
     finally:
-        wm.train(wm_training)
+        wm.train(was_training)
 
 
 def save_preview(run_dir, policy, loss, sampler, samples: int = 4) -> None:
@@ -85,8 +74,7 @@ def save_preview(run_dir, policy, loss, sampler, samples: int = 4) -> None:
     if loss.world_model is None:
         return
     windows = torch.linspace(0, sampler.num_windows - 1, samples).round().long()
-    train_policy = loss.main.policy  # the weights the world model was trained with (not the EMA copy)
-    grid = world_model_preview(train_policy, loss, sampler.batch(windows), max_samples=samples)
+    grid = world_model_preview(loss, sampler.batch(windows), max_samples=samples)
     path = Path(run_dir) / "world_model_preview.png"
     iio.imwrite(path, grid)
     print(f"[rl4d] world-model preview: {path}")

@@ -85,7 +85,7 @@ def test_policy_and_loss_keys_and_shapes(frames, mode):
     assert isinstance(loss, DP4Loss)
     assert (loss.world_model is None) == (mode == "none")
     enc = policy.obs_encoder
-    assert enc.out_dim == TO * (cfg.pc_out_dim + 16 + cfg.voxel_out_dim)
+    assert enc.out_dim == TO * (cfg.pc_out_dim + 16) + cfg.voxel_out_dim
     batch = make_batch(frames)
     loss.train()
     loss.set_step(10)  # past dynamics_start_step
@@ -93,13 +93,13 @@ def test_policy_and_loss_keys_and_shapes(frames, mode):
     keys = {k for k in out.keys() if k.startswith("loss_")}
     if mode == "none":
         assert keys == {"loss_diffusion"}
-        assert "dp4" not in batch.keys()
     else:
         assert keys == {"loss_diffusion", "loss_gaussian_rgb", "loss_gaussian_depth", "loss_dynamics_rgb",
                         "loss_dynamics_depth"}
-        assert batch["dp4", "point_features"].shape == (3, N, cfg.pc_hidden_dims[-1])
-        r = cfg.voxel_resolution
-        assert batch["dp4", "global_volume"].shape == (3, cfg.voxel_feature_dim, r, r, r)
+        wm = loss.world_model
+        assert wm.regressor.local_dim == cfg.pc_hidden_dims[-1] and wm.regressor.global_dim == cfg.voxel_feature_dim
+        # the world model trains the policy's own encoders
+        assert wm.global_encoder is enc.global_encoder and wm.local_encoder.encoder is enc
         assert out["loss_gaussian_rgb"] > 0
         assert (out["loss_gaussian_depth"] > 0) == (mode != "rgb")
         assert (out["loss_dynamics_rgb"] > 0) == (mode == "rgbd_dynamics")
@@ -173,7 +173,7 @@ def test_render_preview_from_policy_features(frames):
 
     torch.manual_seed(0)
     policy, loss = build(tiny_cfg(), frames)
-    grid = world_model_preview(policy, loss, make_batch(frames), max_samples=2)
+    grid = world_model_preview(loss, make_batch(frames), max_samples=2)
     assert grid.dtype.name == "uint8" and grid.shape == (2 * 12, 8 * 12, 3)
 
 
