@@ -59,7 +59,7 @@ def test_episodes_are_the_same_for_different_policies(tmp_path):
             orig = ev._episode_record
 
             def record(traj, end, wave, copy, seed, _orig=orig, _firsts=firsts):
-                _firsts.append(get_sim(ev.env).episode_seed)  # what the simulator was reset with
+                _firsts.append(get_sim(ev.env.base_env._envs[0]).episode_seed)  # what the simulator was reset with
                 return _orig(traj, end, wave, copy, seed)
 
             ev._episode_record = record
