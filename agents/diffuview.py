@@ -142,7 +142,7 @@ class DiffuViewConfig:
     @classmethod
     def paper(cls, **overrides) -> DiffuViewConfig:
         """The paper's policy: 8 MoE blocks of width 768, 4 experts top-2, To 2, chunk 10, DDIM 10, epsilon."""
-        base = dict(backbone=MultiViewModelConfig.paper(), num_queries=32, qformer_dim=384, qformer_heads=8)
+        base = {"backbone": MultiViewModelConfig.paper(), "num_queries": 32, "qformer_dim": 384, "qformer_heads": 8}
         base.update(overrides)
         return cls(**base)
 
@@ -150,8 +150,8 @@ class DiffuViewConfig:
     def quick(cls, **overrides) -> DiffuViewConfig:
         """CPU: 32x32 backbone, Q-Former 16 x 128, 4 MoE blocks of width 128, chunk 8 (Ta 6), x0 prediction
         (learns faster in short runs, as for DP3)."""
-        base = dict(horizon=8, n_obs_steps=2, n_action_steps=6, width=128, depth=4, num_heads=4,
-                    prediction_type="sample")
+        base = {"horizon": 8, "n_obs_steps": 2, "n_action_steps": 6, "width": 128, "depth": 4, "num_heads": 4,
+                    "prediction_type": "sample"}
         base.update(overrides)
         return cls(**base)
 
@@ -231,7 +231,7 @@ class DiffuViewConditionEncoder(nn.Module):
         self.out_dim = n_obs_steps * self.tokens_per_step * self.token_dim + self.text_dim
 
     def tokens(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        missing = [k for k in self.obs_keys if k not in obs.keys()]
+        missing = [k for k in self.obs_keys if k not in obs.keys()]  # noqa: SIM118 (TensorDict has no __contains__)
         if missing:
             raise KeyError(f"DiffuView observation needs {self.obs_keys}; missing {missing}")
         depth = obs["depth"]

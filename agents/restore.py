@@ -76,7 +76,7 @@ def _shapes(cfg) -> tuple[dict[str, tuple[int, ...]], int]:
     env = make_env(cfg.task, **_env_kwargs(cfg, ALL_OBSERVATIONS))
     try:
         spec = env.observation_spec
-        shapes = {k: tuple(spec[k].shape) for k in ALL_OBSERVATIONS if k in spec.keys()}
+        shapes = {k: tuple(spec[k].shape) for k in ALL_OBSERVATIONS if k in spec}
         action_dim = int(env.action_spec.shape[-1])
     finally:
         env.close()

@@ -21,9 +21,16 @@ from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from agents.diffuview import DiffuViewConfig, make_diffuview_agent, pretrained_backbone_config  # noqa: E402
-from agents.imitation import AgentParts, DataConfig, ImitationConfig, replace_model, resolve_run, run_imitation  # noqa: E402,E501
-from agents.training import EvalConfig, TrainConfig, parse_config  # noqa: E402
+from agents.diffuview import DiffuViewConfig, make_diffuview_agent, pretrained_backbone_config
+from agents.imitation import (
+    AgentParts,
+    DataConfig,
+    ImitationConfig,
+    replace_model,
+    resolve_run,
+    run_imitation,
+)
+from agents.training import EvalConfig, TrainConfig, parse_config
 
 DATA_KEYS = ("agent_pos", "pixels", "depth", "intrinsics", "extrinsics")
 
@@ -86,9 +93,14 @@ def with_pretrained_backbone(cfg: DiffuViewMetaWorldConfig) -> DiffuViewMetaWorl
 
 
 def main(argv=None) -> dict:
+    import torch
+
+    from agents.training import resolve_device
     from envs.tasks import get_task
 
     cfg = parse_config(DiffuViewMetaWorldConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
+    if resolve_device(cfg.train.device).type == "cpu":
+        torch.set_num_threads(1)  # CONVENTIONS.md: small ops are slower with two threads on the shared cores
     cfg = with_pretrained_backbone(resolve_run(cfg, suite="metaworld"))
     instruction = get_task(cfg.task).instruction  # == env.instruction; embedded once, stored in the policy
     return run_imitation(cfg, functools.partial(build_agent, instruction=instruction), data_keys=DATA_KEYS)

@@ -26,12 +26,12 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
-from agents.diffuview import PRETRAIN_AGENT  # noqa: E402
-from agents.imitation import qualify_task  # noqa: E402
-from agents.training import (  # noqa: E402
+from agents.diffuview import PRETRAIN_AGENT
+from agents.imitation import qualify_task
+from agents.training import (
     EvalConfig,
     ExperimentConfig,
     RunLogger,
@@ -43,7 +43,7 @@ from agents.training import (  # noqa: E402
     resolve_device,
     seed_everything,
 )
-from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth  # noqa: E402
+from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
 
 
 @dataclass
@@ -196,7 +196,10 @@ def save_grid(model, batch, num_sources: int, path: Path, steps: int, seed: int 
     cols = [sources[:, i] for i in range(num_sources)] + [warped, generated, truth]
     tiles = [_to_uint8(c, scale) for c in cols]  # each [R, h, w, 3]
     pad = np.full((rows, tiles[0].shape[1], 4, 3), 255, np.uint8)
-    row_imgs = np.concatenate(sum(([t, pad] for t in tiles), [])[:-1], axis=2)  # [R, h, W_total, 3]
+    pieces = []
+    for tile in tiles:
+        pieces += [tile, pad]
+    row_imgs = np.concatenate(pieces[:-1], axis=2)  # [R, h, W_total, 3]
     hpad = np.full((rows, 4, row_imgs.shape[2], 3), 255, np.uint8)
     grid = np.concatenate(np.concatenate([row_imgs, hpad], axis=1), axis=0)[:-4]
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -233,6 +236,8 @@ def resolve(cfg: DiffuViewPretrainConfig) -> DiffuViewPretrainConfig:
 def main(argv=None) -> dict:
     cfg = resolve(parse_config(DiffuViewPretrainConfig, {"quick": quick, "paper": paper}, argv,
                                default_preset="quick"))
+    if resolve_device(cfg.train.device).type == "cpu":
+        torch.set_num_threads(1)  # CONVENTIONS.md: small ops are slower with two threads on the shared cores
     seed_everything(cfg.train.seed)
     run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

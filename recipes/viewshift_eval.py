@@ -22,8 +22,8 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
+import numpy as np
+import torch
 
 
 @dataclass
@@ -150,7 +150,8 @@ def main(argv=None) -> dict:
     from agents.training import parse_config
 
     cfg = parse_config(ViewShiftConfig, None, argv)
-    torch.set_num_threads(max(1, min(torch.get_num_threads(), 1 if not torch.cuda.is_available() else 4)))
+    if not torch.cuda.is_available():
+        torch.set_num_threads(1)  # small-op rendering and DDIM loops are faster on one thread (CONVENTIONS.md)
     out_dir = Path(cfg.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     records = [evaluate_run(r, cfg, out_dir) for r in cfg.run_dirs]

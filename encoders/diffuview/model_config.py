@@ -77,9 +77,9 @@ class MultiViewModelConfig:
     @classmethod
     def paper(cls, vae_path: str = "weights/sd-vae", **overrides) -> MultiViewModelConfig:
         """GPU: SD VAE latents of 256x256 images, wider UNet (the paper fine-tunes a large model at 512x512)."""
-        base = dict(latent="sd_vae", vae_path=vae_path, image_size=(256, 256), channels=(128, 256, 512, 512),
-                    attention_levels=(False, True, True, True), layers_per_level=2, num_heads=8,
-                    conditioner_hidden=64)
+        base = {"latent": "sd_vae", "vae_path": vae_path, "image_size": (256, 256), "channels": (128, 256, 512, 512),
+                    "attention_levels": (False, True, True, True), "layers_per_level": 2, "num_heads": 8,
+                    "conditioner_hidden": 64}
         base.update(overrides)
         return cls(**base)
 

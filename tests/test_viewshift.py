@@ -1,0 +1,121 @@
+"""View-shift evaluation: rebuilding policies from run dirs (``agents.restore``), the success table and plot, and an
+end-to-end run of ``recipes/viewshift_eval.py`` on tiny trained runs (slow)."""
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pytest
+import torch
+
+from agents.restore import find_config_class
+
+torch.set_num_threads(1)
+
+
+def test_config_class_is_found_for_module_and_script_runs():
+    module, cls = find_config_class("recipes.diffuview_metaworld.DiffuViewMetaWorldConfig")
+    assert cls.__name__ == "DiffuViewMetaWorldConfig" and hasattr(module, "restore_agent")
+    module2, cls2 = find_config_class("__main__.DP3MetaWorldConfig")  # a run started as `python recipes/...py`
+    assert module2.__name__ == "recipes.dp3_metaworld" and cls2.__name__ == "DP3MetaWorldConfig"
+    with pytest.raises(KeyError, match="NoSuchConfig"):
+        find_config_class("__main__.NoSuchConfig")
+    with pytest.raises(ValueError):
+        find_config_class("NoModule")
+
+
+def test_restore_needs_a_run_dir(tmp_path):
+    from agents.restore import restore_policy
+
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        restore_policy(tmp_path)
+
+
+def test_table_groups_seeds_and_plot_is_written(tmp_path):
+    from recipes.viewshift_eval import ViewShiftConfig, group_runs, markdown, plot
+
+    angles = (0.0, 30.0)
+    records = [
+        {"run_dir": "a0", "agent": "dp3", "task": "metaworld/reach-v3", "seed": 0, "success": {"0": 1.0, "30": 0.5}},
+        {"run_dir": "a1", "agent": "dp3", "task": "metaworld/reach-v3", "seed": 1, "success": {"0": 0.5, "30": 0.0}},
+        {"run_dir": "b0", "agent": "diffuview", "task": "metaworld/reach-v3", "seed": 0,
+         "success": {"0": 1.0, "30": 1.0}},
+    ]
+    groups = group_runs(records, angles)
+    dp3 = next(g for g in groups if g["agent"] == "dp3")
+    assert dp3["seeds"] == 2 and dp3["mean"] == {"0": 0.75, "30": 0.25}
+    assert dp3["std"]["0"] == pytest.approx(0.3535, abs=1e-3) and dp3["average"] == 0.5
+    table = markdown(records, groups, angles, episodes=2)
+    assert "| dp3 | metaworld/reach-v3 | 2 | 0.75 ± 0.35 | 0.25 ± 0.35 | 0.50 |" in table
+    path = plot(groups, angles, tmp_path / "vs.png")
+    assert path.stat().st_size > 1000
+    with pytest.raises(ValueError, match="run dir"):
+        ViewShiftConfig()
+    with pytest.raises(ValueError, match="multiple"):
+        ViewShiftConfig(run_dirs=("x",), episodes=3, n_envs=2)
+
+
+TINY = [
+    "--task", "reach-v3", "--data.num_demos", "1", "--data.image_size", "24", "24", "--data.num_points", "64",
+    "--train.steps", "2", "--train.warmup_steps", "1", "--train.batch_size", "4", "--train.eval_every", "0",
+    "--train.checkpoint_every", "2", "--train.progress_bar", "False",
+    "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "6", "--wandb.mode", "disabled",
+]
+DIFFUVIEW_TINY = [
+    "--model.text_encoder", "hash", "--model.backbone.image_size", "16", "16", "--model.backbone.latent_resolution",
+    "16", "--model.width", "32", "--model.depth", "2", "--model.qformer_dim", "32", "--model.num_queries", "4",
+]
+
+
+@pytest.mark.slow
+def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, monkeypatch, capsys):
+    from recipes import diffuview_metaworld, viewshift_eval
+
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "diffuview"
+    diffuview_metaworld.main(["--run_dir", str(run), *TINY, *DIFFUVIEW_TINY])
+    assert "FROM SCRATCH" in capsys.readouterr().out  # no --model.pretrained: said clearly
+    out = tmp_path / "vs"
+    result = viewshift_eval.main(["--run_dirs", str(run), "--angles", "0", "30", "--episodes", "1",
+                                  "--max_steps", "6", "--out_dir", str(out)])
+    saved = json.loads((out / "viewshift.json").read_text())
+    assert saved["angles"] == [0.0, 30.0]
+    rec = saved["runs"][0]
+    assert rec["agent"] == "diffuview" and set(rec["success"]) == {"0", "30"}
+    assert all(0.0 <= v <= 1.0 for v in rec["success"].values())
+    assert (out / "viewshift.png").stat().st_size > 1000 and "30°" in (out / "viewshift.md").read_text()
+    # each angle wrote its own Evaluator record with the shift it ran under
+    shifts = sorted(json.loads(p.read_text())["camera_shift_deg"] for p in out.rglob("eval_*.json"))
+    assert shifts == [0.0, 30.0]
+    assert result["groups"][0]["seeds"] == 1
+
+
+@pytest.mark.slow
+def test_restore_rebuilds_the_trained_dp3_policy(tmp_path, monkeypatch):
+    from agents.restore import restore_policy
+    from agents.training.checkpoint import load_weights
+    from recipes import dp3_metaworld
+
+    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+    run = tmp_path / "dp3"
+    dp3_metaworld.main(["--run_dir", str(run), *TINY])
+    config = json.loads((run / "config.json").read_text())
+    config["_config_class"] = "__main__.DP3MetaWorldConfig"  # as written by `python recipes/dp3_metaworld.py`
+    (run / "config.json").write_text(json.dumps(config))
+    policy, cfg, env_factory = restore_policy(run)
+    assert cfg.agent == "dp3" and cfg.task == "metaworld/reach-v3"
+    assert bool(policy.action_normalizer.fitted)  # normaliser statistics came with the weights
+    env = env_factory()
+    try:
+        td = env.reset()
+        assert set(policy.obs_encoder.obs_keys) <= set(td.keys())
+    finally:
+        env.close()
+    # the same weights as the checkpoint's EMA: a second load changes nothing
+    obs = {k: td[k].unsqueeze(0).unsqueeze(0).expand(1, policy.n_obs_steps, *td[k].shape)
+           for k in policy.obs_encoder.obs_keys}
+    a1 = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    load_weights(run, policy, which="ema")
+    a2 = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(a1, a2)
