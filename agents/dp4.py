@@ -21,10 +21,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Literal
+
+import torch
 
 from agents.diffusion_policy import DiffusionPolicy
 from agents.dp3 import DP3Config, obs_shapes
+from agents.imitation import AgentParts
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.networks.conditional_unet1d import ConditionalUnet1D
@@ -206,4 +210,48 @@ def make_world_model_loss(cfg: DP4Config, encoder: DP4ObservationEncoder, action
     )
 
 
-__all__ = ["DP4Config", "DP4Loss", "WORLD_MODELS", "make_dp4_agent", "make_world_model_loss", "world_model_keys"]
+DATA_KEYS = ("agent_pos", "point_cloud", "pixels", "depth", "intrinsics", "extrinsics")
+"""What DP4's demos record: the policy's inputs plus the RGB-D views and cameras its world model renders into."""
+
+
+def world_model_preview(loss: DP4Loss, batch, max_samples: int = 4):
+    """uint8 image grid ``[rows * h, 8 * w, 3]`` of the world model on a window ``batch`` (see
+    ``DynamicGaussianWorldModelLoss.render_preview``); it runs the policy encoders it was trained with."""
+    wm = loss.world_model
+    if wm is None:
+        raise ValueError("this DP4 loss has no world model (world_model='none')")
+    was_training = wm.training
+    wm.eval()
+    try:
+        return wm.render_preview(batch, max_samples=max_samples)
+    finally:
+        wm.train(was_training)
+
+
+def save_world_model_preview(run_dir, policy, loss: DP4Loss, sampler, samples: int = 4):
+    """``AgentParts.after_training`` hook: ``<run_dir>/world_model_preview.png`` over windows spread across the
+    demos (rows: observed RGB | rendered RGB | observed depth | rendered depth | true next RGB | predicted next
+    RGB | true next depth | predicted next depth). Returns the path (None without a world model)."""
+    import imageio.v3 as iio
+
+    if loss.world_model is None:
+        return None
+    windows = torch.linspace(0, sampler.num_windows - 1, samples).round().long()
+    path = Path(run_dir) / "world_model_preview.png"
+    iio.imwrite(path, world_model_preview(loss, sampler.batch(windows), max_samples=samples))
+    print(f"[rl4d] world-model preview: {path}")
+    return path
+
+
+def dp4_agent_parts(model: DP4Config, shapes, action_dim: int, task_box) -> AgentParts:
+    """A recipe's ``build_agent`` (bind ``task_box`` with ``functools.partial``): policy, loss, the sampler's
+    obs and next-obs keys, and the preview hook."""
+    policy, loss = make_dp4_agent(model, shapes, action_dim, task_box)
+    extra, next_keys = world_model_keys(model)
+    keys = list(dict.fromkeys([*policy.obs_encoder.obs_keys, *extra]))
+    return AgentParts(policy, loss, sampler_keys=keys, next_obs_keys=next_keys,
+                      after_training=save_world_model_preview)
+
+
+__all__ = ["DATA_KEYS", "DP4Config", "DP4Loss", "WORLD_MODELS", "dp4_agent_parts", "make_dp4_agent",
+           "make_world_model_loss", "save_world_model_preview", "world_model_keys", "world_model_preview"]

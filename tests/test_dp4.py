@@ -169,7 +169,7 @@ def test_inference_never_touches_the_world_model(frames):
 
 
 def test_render_preview_from_policy_features(frames):
-    from recipes.dp4_adroit import world_model_preview
+    from agents.dp4 import world_model_preview
 
     torch.manual_seed(0)
     policy, loss = build(tiny_cfg(), frames)

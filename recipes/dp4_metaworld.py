@@ -1,0 +1,66 @@
+"""Train and evaluate DP4 (DP3 + global voxel encoder + dynamic Gaussian world model loss) on a MetaWorld task.
+
+    python recipes/dp4_metaworld.py                                     # quick preset, button-press, CPU minutes
+    python recipes/dp4_metaworld.py --task drawer-open-v3 --model.world_model rgbd   # an ablation
+    python recipes/dp4_metaworld.py --preset paper --train.device cuda --wandb.mode online
+    python recipes/dp4_metaworld.py --resume                            # continue a killed run
+
+After training it writes ``<run_dir>/world_model_preview.png``: per row observed RGB | rendered RGB | observed
+depth | rendered depth | true next RGB | predicted next RGB | true next depth | predicted next depth.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from dataclasses import dataclass, field
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import torch  # noqa: E402
+
+from agents.dp4 import DATA_KEYS, DP4Config, dp4_agent_parts  # noqa: E402
+from agents.imitation import DataConfig, ImitationConfig, resolve_run, run_imitation  # noqa: E402
+from agents.training import EvalConfig, TrainConfig, parse_config  # noqa: E402
+from envs.tasks import get_task  # noqa: E402
+
+
+@dataclass
+class DP4MetaWorldConfig(ImitationConfig):
+    agent: str = "dp4"
+    task: str = "button-press-v3"
+    model: DP4Config = field(default_factory=DP4Config.quick)
+
+
+def quick() -> DP4MetaWorldConfig:
+    """CPU minutes: small UNet, 12^3 grid, 2 renders of 32 px per step, 10 demos, 1000 steps at batch 32
+    (dynamics from step 150), 10 eval episodes; demos end once success has held."""
+    return DP4MetaWorldConfig(
+        model=DP4Config.quick(),
+        data=DataConfig(num_demos=10, stop_after_success=True),
+        train=TrainConfig(steps=1000, batch_size=32, lr=1e-4, warmup_steps=100, eval_every=1000,
+                          checkpoint_every=500, log_every=50),
+        eval=EvalConfig(episodes=10, best_k=1),
+    )
+
+
+def paper() -> DP4MetaWorldConfig:
+    """DP4's settings (GPU): DP3's UNet, batch 32, 512 points, dynamics from step 500, 64^3 grid, 10 demos."""
+    return DP4MetaWorldConfig(
+        model=DP4Config.paper(),
+        data=DataConfig(num_demos=10, num_points=512, stop_after_success=True),
+        train=TrainConfig(steps=100_000, batch_size=32, warmup_steps=500, eval_every=10_000, checkpoint_every=5000),
+        eval=EvalConfig(episodes=20, best_k=5),
+    )
+
+
+def main(argv=None) -> dict:
+    torch.set_num_threads(1)
+    cfg = parse_config(DP4MetaWorldConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
+    cfg = resolve_run(cfg, suite="metaworld")
+    build_agent = functools.partial(dp4_agent_parts, task_box=get_task(cfg.task).workspace_box)
+    return run_imitation(cfg, build_agent, data_keys=DATA_KEYS)
+
+
+if __name__ == "__main__":
+    main()
