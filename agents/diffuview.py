@@ -3,8 +3,9 @@
 Wiring (one policy step, ``To`` frames of ONE deployed camera)::
 
     ("obs", pixels|depth|intrinsics|extrinsics) [B, To, ...]
-        --DiffuViewUNetEncoder (one UNet pass per frame, no denoising loop; frozen by default)-->
-        multi-scale up-block features --FiLMQFormer (FiLM from the instruction embedding)--> [B, To, K, D]
+        --DiffuViewUNetEncoder (one UNet pass per frame, no denoising loop; frozen when pretrained)-->
+        multi-scale up-block features (optionally pooled to <= feature_pool per side)
+        --FiLMQFormer (FiLM from the instruction embedding)--> [B, To, K, D]
     ("obs", agent_pos) [B, To, S] --min-max--> MLP --> one more token per frame               [B, To, 1, D]
     condition = concat(flatten(tokens [B, To, K+1, D]), instruction_emb [text_dim])
         --DiffusionPolicy(noise_net=MoETransformerNoiseNet via FlatConditionMoENet)--> action chunk [B, Tp, A]
@@ -35,6 +36,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
@@ -86,6 +88,9 @@ class DiffuViewConfig:
     """None = frozen when ``pretrained`` is given, trained with the policy when the backbone starts from scratch."""
     encoder_timestep: int = 10
     use_target_slot: bool = False
+    feature_pool: int | None = None
+    """average-pool UNet feature maps larger than this (per side) before the Q-Former (fewer memory tokens:
+    at 32x32, 16 turns 64 + 256 + 1024 tokens into 64 + 256 + 256, ~3x faster Q-Former training); None = keep."""
     use_plucker: bool = True
     use_film: bool = True
     text_encoder: str = "minilm"
@@ -134,6 +139,8 @@ class DiffuViewConfig:
         if not 0 <= self.encoder_timestep < self.backbone.num_train_timesteps:
             raise ValueError(f"encoder_timestep must be in [0, {self.backbone.num_train_timesteps}), got "
                              f"{self.encoder_timestep}")
+        if self.feature_pool is not None and self.feature_pool < 1:
+            raise ValueError(f"feature_pool must be >= 1 or None, got {self.feature_pool}")
         if self.moe_balance_weight < 0:
             raise ValueError(f"moe_balance_weight must be >= 0, got {self.moe_balance_weight}")
         if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
@@ -148,10 +155,10 @@ class DiffuViewConfig:
 
     @classmethod
     def quick(cls, **overrides) -> DiffuViewConfig:
-        """CPU: 32x32 backbone, Q-Former 16 x 128, 4 MoE blocks of width 128, chunk 8 (Ta 6), x0 prediction
-        (learns faster in short runs, as for DP3)."""
+        """CPU: 32x32 backbone (features pooled to <= 16x16), Q-Former 16 x 128, 4 MoE blocks of width 128,
+        chunk 8 (Ta 6), x0 prediction (learns faster in short runs, as for DP3)."""
         base = {"horizon": 8, "n_obs_steps": 2, "n_action_steps": 6, "width": 128, "depth": 4, "num_heads": 4,
-                    "prediction_type": "sample"}
+                    "prediction_type": "sample", "feature_pool": 16}
         base.update(overrides)
         return cls(**base)
 
@@ -213,9 +220,11 @@ class DiffuViewConditionEncoder(nn.Module):
     """
 
     def __init__(self, observation: DiffuViewObservationEncoder, n_obs_steps: int, instruction_emb: torch.Tensor,
-                 use_film: bool, state_dim: int | None, max_depth: float, state_key: str = "agent_pos"):
+                 use_film: bool, state_dim: int | None, max_depth: float, state_key: str = "agent_pos",
+                 feature_pool: int | None = None):
         super().__init__()
         self.observation = observation
+        self.feature_pool = feature_pool
         self.n_obs_steps = n_obs_steps
         self.use_film = use_film
         self.max_depth = float(max_depth)
@@ -237,10 +246,16 @@ class DiffuViewConditionEncoder(nn.Module):
         depth = obs["depth"]
         if depth.dim() != 4 or depth.shape[1] != self.n_obs_steps:
             raise ValueError(f"depth must be [B, To={self.n_obs_steps}, H, W] (one camera), got {tuple(depth.shape)}")
-        b = depth.shape[0]
-        text = self.instruction_emb.unsqueeze(0).expand(b, -1) if self.use_film else None
-        tokens = self.observation(obs["pixels"], clip_depth(depth, self.max_depth), obs["intrinsics"].float(),
-                                  obs["extrinsics"].float(), text)
+        b, to = depth.shape[:2]
+        feats = self.observation.unet_encoder(
+            obs["pixels"].flatten(0, 1), clip_depth(depth, self.max_depth).flatten(0, 1),
+            obs["intrinsics"].float().flatten(0, 1), obs["extrinsics"].float().flatten(0, 1),
+        )
+        if self.feature_pool is not None:
+            p = self.feature_pool
+            feats = [F.adaptive_avg_pool2d(f, (min(p, f.shape[-2]), min(p, f.shape[-1]))) for f in feats]
+        text = self.instruction_emb.unsqueeze(0).expand(b * to, -1) if self.use_film else None
+        tokens = self.observation.qformer(feats, text).unflatten(0, (b, to))
         if self.state_proj is not None:
             state = self.normalizer.normalize(self.state_key, obs[self.state_key].float())
             tokens = torch.cat([tokens, self.state_proj(state).unsqueeze(2)], dim=2)
@@ -326,7 +341,7 @@ def make_diffuview_agent(cfg: DiffuViewConfig, shapes: Mapping[str, tuple[int, .
                           use_film=cfg.use_film)
     encoder = DiffuViewConditionEncoder(
         DiffuViewObservationEncoder(unet_enc, qformer), cfg.n_obs_steps, emb, cfg.use_film, state_dim,
-        cfg.backbone.max_depth, cfg.state_key,
+        cfg.backbone.max_depth, cfg.state_key, cfg.feature_pool,
     )
     net = MoETransformerNoiseNet(MoETransformerConfig(
         action_dim=action_dim, obs_dim=cfg.qformer_dim, lang_dim=cfg.text_dim, horizon=cfg.horizon,

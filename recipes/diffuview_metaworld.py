@@ -43,12 +43,13 @@ class DiffuViewMetaWorldConfig(ImitationConfig):
 
 
 def quick() -> DiffuViewMetaWorldConfig:
-    """CPU: 10 demos ending at success, 64x64 renders (resized to the 32x32 backbone), 1000 steps of batch 32."""
+    """CPU: 10 demos ending at success, 64x64 renders (resized to the 32x32 backbone), 600 steps of batch 16
+    (~1-4 s a step on one shared core with the frozen backbone)."""
     return DiffuViewMetaWorldConfig(
         model=DiffuViewConfig.quick(),
         data=DataConfig(num_demos=10, image_size=(64, 64), stop_after_success=True),
-        train=TrainConfig(steps=1000, batch_size=32, lr=3e-4, warmup_steps=50, eval_every=500,
-                          checkpoint_every=500, log_every=25),
+        train=TrainConfig(steps=600, batch_size=16, lr=3e-4, warmup_steps=50, eval_every=300,
+                          checkpoint_every=300, log_every=25),
         eval=EvalConfig(episodes=20, best_k=2),
     )
 
