@@ -97,3 +97,13 @@ def test_hammer_expert_succeeds_and_is_deterministic():
     torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
     assert first[0]["action"].abs().max() <= 1.0
     assert first[0]["expert", "q_des"].shape == (200, 26)
+
+
+def test_door_expert_succeeds_and_is_deterministic():
+    """Two fixed seeds open the door past 1.35 rad at the last step; the same seed gives the same actions."""
+    first = _episodes("adroit/door", seed=7, episodes=2)
+    assert [bool(b["next", "success"][-1]) for b in first] == [True, True]
+    again = _episodes("adroit/door", seed=7, episodes=1)
+    torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
+    assert first[0]["action"].abs().max() <= 1.0
+    assert first[0]["expert", "q_des"].shape == (200, 28)

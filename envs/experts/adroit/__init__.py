@@ -4,6 +4,7 @@
 |---|---|---|
 | ``adroit/relocate`` | :class:`RelocateExpert` | IK grasp over 8 arm joints, lift, carry with the measured grip offset |
 | ``adroit/hammer`` | :class:`HammerExpert` | fixed joint-space grasp (stiff fingers), lift, IK-aimed strike |
+| ``adroit/door`` | :class:`DoorExpert` | IK hook grasp, latch turn, pull, round the free edge, push from behind |
 | ``adroit/pen`` | :class:`PenMpcExpert` | sampling MPC (spline plans, ``mujoco.rollout`` on a model copy) |
 
 Factories take ``(task_name, env)`` with ``env`` from ``envs.make_env`` and read the model from its simulator
@@ -15,12 +16,13 @@ from __future__ import annotations
 import functools
 from typing import Any
 
+from envs.experts.adroit.door import DoorExpert
 from envs.experts.adroit.hammer import HammerExpert
 from envs.experts.adroit.pen import PenMpcExpert
 from envs.experts.adroit.relocate import RelocateExpert
 from envs.experts.base import Controller, get_sim, register_expert
 
-__all__ = ["HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
+__all__ = ["DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
 
 
 def _relocate(task_name: str, env: Any) -> Controller:
@@ -29,6 +31,10 @@ def _relocate(task_name: str, env: Any) -> Controller:
 
 def _hammer(task_name: str, env: Any) -> Controller:
     return HammerExpert(get_sim(env).model)
+
+
+def _door(task_name: str, env: Any) -> Controller:
+    return DoorExpert(get_sim(env).model)
 
 
 def _pen(task_name: str, env: Any, **planner: Any) -> Controller:
@@ -43,3 +49,4 @@ def pen_expert_factory(**planner: Any):
 register_expert("adroit/relocate", _relocate)
 register_expert("adroit/pen", _pen)
 register_expert("adroit/hammer", _hammer)
+register_expert("adroit/door", _door)

@@ -31,8 +31,8 @@ GAINS = {"ARTz": (2000, 120), "ARRx": (500, 0), "ARRy": (500, 0), "ARRz": (500, 
          "WRJ0": (30, 0.3)}
 #: Step counts of the phases (``settle``: extra steps on the lever before wrapping; ``stall``: steps without door
 #: progress that end the pull).
-STEPS = {"approach": 25, "descend": 12, "settle": 4, "wrap": 8, "turn": 18, "stall": 8, "back_off": 10, "side": 15,
-         "behind": 15, "slide": 12}
+STEPS = {"approach": 20, "descend": 10, "settle": 3, "wrap": 8, "turn": 15, "stall": 5, "back_off": 6, "side": 10,
+         "behind": 12, "slide": 10}
 
 
 class DoorExpert(Controller):
@@ -58,10 +58,10 @@ class DoorExpert(Controller):
         clear_x: float = -0.45,
         back: float = 0.04,
         push_gap: float = 0.06,
-        push_x: float = -0.15,
-        slide_gap: float = 0.02,
+        push_x: float = -0.1,
+        slide_gap: float = 0.05,
         push_depth: float = 0.08,
-        reach_tol: float = 0.04,
+        reach_tol: float = 0.07,
         steps: dict | None = None,
     ):
         self.model = model
