@@ -214,7 +214,11 @@ def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
     ])
     preview = run_dir / "world_model_preview.png"
     assert preview.is_file() and preview.stat().st_size > 0
-    assert (run_dir / "evals.jsonl").is_file()
-    assert summary["runs"] or summary
+    import json
+
+    evals = [json.loads(line) for line in (run_dir / "evals.jsonl").read_text().splitlines()]
+    assert evals and 0.0 <= evals[-1]["success_rate"] <= 1.0
+    assert (run_dir / "results.md").is_file() and "adroit/hammer" in (run_dir / "results.md").read_text()
+    assert summary["timings"]["train_and_eval_s"] > 0
     metrics = (run_dir / "metrics.jsonl").read_text()
     assert "loss_gaussian_rgb" in metrics and "loss_dynamics_rgb" in metrics
