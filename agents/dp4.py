@@ -253,5 +253,15 @@ def dp4_agent_parts(model: DP4Config, shapes, action_dim: int, task_box) -> Agen
                       after_training=save_world_model_preview)
 
 
-__all__ = ["DATA_KEYS", "DP4Config", "DP4Loss", "WORLD_MODELS", "dp4_agent_parts", "make_dp4_agent",
-           "make_world_model_loss", "save_world_model_preview", "world_model_keys", "world_model_preview"]
+__all__ = [
+    "DATA_KEYS",
+    "WORLD_MODELS",
+    "DP4Config",
+    "DP4Loss",
+    "dp4_agent_parts",
+    "make_dp4_agent",
+    "make_world_model_loss",
+    "save_world_model_preview",
+    "world_model_keys",
+    "world_model_preview",
+]

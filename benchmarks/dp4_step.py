@@ -22,12 +22,12 @@ import time
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
-from tensordict import TensorDict  # noqa: E402
+import torch
+from tensordict import TensorDict
 
-from agents.dp3 import DP3Config, make_dp3_agent  # noqa: E402
-from agents.dp4 import DP4Config, make_dp4_agent  # noqa: E402
-from envs.tasks import get_task  # noqa: E402
+from agents.dp3 import DP3Config, make_dp3_agent
+from agents.dp4 import DP4Config, make_dp4_agent
+from envs.tasks import get_task
 
 TASK = "adroit/hammer"
 KEYS = ("agent_pos", "point_cloud", "pixels", "depth", "intrinsics", "extrinsics")
@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
     times = {v: [] for v in variants}
     for _ in range(args.reps):  # interleaved
         for name, (agent, step) in variants.items():
-            times[name].append(timed(lambda: train_step(agent, step), device))
+            times[name].append(timed(lambda a=agent, s=step: train_step(a, s), device))
 
     obs = batch[:1]["obs"]
     lat = {"dp3": [], "dp4": []}
@@ -137,8 +137,8 @@ def main(argv=None) -> dict:
             agents[name][0].eval()
             agents[name][0].predict_action(obs)
         for _ in range(args.latency_reps):
-            for name in lat:
-                lat[name].append(timed(lambda: agents[name][0].predict_action(obs), device))
+            for name in lat:  # noqa: PLC0206
+                lat[name].append(timed(lambda n=name: agents[n][0].predict_action(obs), device))
 
     def med(xs, i):
         return statistics.median(x[i] for x in xs)

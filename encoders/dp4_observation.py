@@ -20,7 +20,6 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from agents.normalizer import MinMaxNormalizer

@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch  # noqa: E402
+import torch
 
-from agents.dp4 import DATA_KEYS, DP4Config, dp4_agent_parts  # noqa: E402
-from agents.imitation import DataConfig, ImitationConfig, resolve_run, run_imitation  # noqa: E402
-from agents.training import EvalConfig, TrainConfig, parse_config  # noqa: E402
-from envs.tasks import get_task  # noqa: E402
+from agents.dp4 import DATA_KEYS, DP4Config, dp4_agent_parts
+from agents.imitation import DataConfig, ImitationConfig, resolve_run, run_imitation
+from agents.training import EvalConfig, TrainConfig, parse_config
+from envs.tasks import get_task
 
 
 @dataclass

@@ -60,7 +60,7 @@ def make_batch(frames, batch_size: int = 3, action_dim: int = 26) -> TensorDict:
 
 
 def tiny_cfg(**overrides) -> DP4Config:
-    base = dict(down_dims=(16, 32), blocks_per_level=1, diffusion_step_embed_dim=16, pc_hidden_dims=(16, 32),
+    base = dict(down_dims=(16, 32), blocks_per_level=1,  # noqa: C408 diffusion_step_embed_dim=16, pc_hidden_dims=(16, 32),
                 pc_out_dim=16, state_hidden_dims=(16,), voxel_resolution=6, voxel_width=4, voxel_feature_dim=8,
                 voxel_out_dim=16, regressor_hidden_dim=16, regressor_layers=1, deformation_hidden_dim=16,
                 deformation_layers=1, render_subbatch=2, render_size=(12, 12), dynamics_start_step=3,
@@ -90,7 +90,7 @@ def test_policy_and_loss_keys_and_shapes(frames, mode):
     loss.train()
     loss.set_step(10)  # past dynamics_start_step
     out = loss(batch)
-    keys = {k for k in out.keys() if k.startswith("loss_")}
+    keys = {k for k in out.keys() if k.startswith("loss_")}  # noqa: SIM118 (a TensorDict iterates its batch)
     if mode == "none":
         assert keys == {"loss_diffusion"}
     else:
@@ -132,7 +132,7 @@ def test_world_model_gradients_reach_point_and_voxel_encoders(frames):
 
 def test_dynamics_off_before_start_step_and_on_after(frames):
     torch.manual_seed(0)
-    policy, loss = build(tiny_cfg(dynamics_start_step=3), frames)
+    _, loss = build(tiny_cfg(dynamics_start_step=3), frames)
     loss.train()
     batch = make_batch(frames)
     loss.set_step(2)
@@ -172,7 +172,7 @@ def test_render_preview_from_policy_features(frames):
     from agents.dp4 import world_model_preview
 
     torch.manual_seed(0)
-    policy, loss = build(tiny_cfg(), frames)
+    _, loss = build(tiny_cfg(), frames)
     grid = world_model_preview(loss, make_batch(frames), max_samples=2)
     assert grid.dtype.name == "uint8" and grid.shape == (2 * 12, 8 * 12, 3)
 
