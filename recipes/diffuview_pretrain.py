@@ -93,6 +93,8 @@ class DiffuViewPretrainConfig(ExperimentConfig):
     """DDIM steps when generating held-out target views."""
     eval_sources: tuple[int, ...] = field(default=(1, 2), metadata={"fingerprint": False})
     """numbers of source views N reported in the results table (each < views per sample)."""
+    eval_only: bool = field(default=False, metadata={"fingerprint": False})
+    """skip training: write the results table and grids for the newest checkpoint in run_dir (its EMA weights)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -260,22 +262,30 @@ def main(argv=None) -> dict:
         rows = cross_view_table(ema_model, held, cfg.eval_sources[:1], cfg.eval_sample_steps)
         return {f"{k}_n{rows[0]['num_sources']}": v for k, v in rows[0].items() if k.startswith(("psnr", "gain"))}
 
-    logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
     t0 = time.perf_counter()
-    try:
-        trainer = Trainer(model, loss, batches, cfg.train, run_dir, evaluate=evaluate, logger=logger,
-                          agent=cfg.agent, config=cfg)
-        fit = trainer.fit()
-    finally:
-        logger.close()
+    if cfg.eval_only:
+        from agents.training.checkpoint import load_weights
+
+        ema = model.to(device).eval()
+        meta = load_weights(run_dir, ema, which="ema", agent=cfg.agent)
+        step, fit = int(meta["step"]), {}
+        print(f"[rl4d] eval_only: EMA weights of step {step} from {run_dir}/checkpoints")
+    else:
+        logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
+        try:
+            trainer = Trainer(model, loss, batches, cfg.train, run_dir, evaluate=evaluate, logger=logger,
+                              agent=cfg.agent, config=cfg)
+            fit = trainer.fit()
+        finally:
+            logger.close()
+        ema, step = trainer.ema_model, trainer.step
     train_s = time.perf_counter() - t0
 
-    ema = trainer.ema_model
     rows = cross_view_table(ema, held, cfg.eval_sources, cfg.eval_sample_steps)
     grids = [str(save_grid(ema, held, n, run_dir / f"grid_n{n}.png", cfg.eval_sample_steps))
              for n in cfg.eval_sources]
     result = {
-        "agent": cfg.agent, "tasks": [t for t, _, _ in datasets], "steps": trainer.step,
+        "agent": cfg.agent, "tasks": [t for t, _, _ in datasets], "steps": step,
         "heldout_states": int(held.batch_size[0]), "views_per_sample": int(held.batch_size[1]),
         "sample_steps": cfg.eval_sample_steps, "cross_view": rows, "grids": grids,
         "final_loss": {k: v for k, v in fit.items() if isinstance(v, (int, float))},
@@ -283,7 +293,7 @@ def main(argv=None) -> dict:
         "checkpoint": str(run_dir / "checkpoints"),
     }
     (run_dir / "results.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
-    header = (f"DiffuView pretraining, {trainer.step} steps, {result['heldout_states']} held-out states x "
+    header = (f"DiffuView pretraining, {step} steps, {result['heldout_states']} held-out states x "
               f"{result['views_per_sample']} views ({', '.join(result['tasks'])}), DDIM {cfg.eval_sample_steps}; "
               "grids: sources | warp-only | generated | true")
     table = markdown_table(rows, header)

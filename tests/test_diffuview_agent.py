@@ -184,11 +184,12 @@ def pretrained_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_pretrain_recipe_writes_psnr_table_grids_and_weights(pretrained_run):
+def test_pretrain_recipe_writes_psnr_table_grids_and_weights(pretrained_run, monkeypatch):
     import imageio.v3 as iio
 
     from agents.diffuview import pretrained_backbone_config
     from agents.training.checkpoint import load_weights
+    from recipes import diffuview_pretrain
 
     root, _result = pretrained_run
     run = root / "pretrain"
@@ -204,6 +205,13 @@ def test_pretrain_recipe_writes_psnr_table_grids_and_weights(pretrained_run):
     model = backbone.build()
     meta = load_weights(run, model, which="ema", agent="diffuview_pretrain")
     assert meta["step"] == 3
+    # eval_only re-evaluates the saved EMA weights: the same table (fixed held-out states and sampling seed)
+    monkeypatch.setenv("RL4D_CACHE", str(root / "cache"))
+    again = diffuview_pretrain.main(["--run_dir", str(run), *PRETRAIN_TINY, "--eval_only", "True"])
+    assert again["steps"] == 3
+    for a, b in zip(again["cross_view"], saved["cross_view"]):
+        assert a["psnr_diffusion"] == pytest.approx(b["psnr_diffusion"], abs=1e-4)
+        assert a["psnr_warp"] == pytest.approx(b["psnr_warp"], abs=1e-4)
 
 
 @pytest.mark.slow
