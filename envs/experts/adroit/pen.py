@@ -5,16 +5,24 @@ this expert samples ``samples`` action plans over ``horizon`` env steps around i
 a private model copy with ``mujoco.rollout``, refits the plan to the best ones and executes its first action; the
 refitted plan, shifted one step, warm starts the next step.
 
-Plans are cubic-free piecewise-linear splines with ``knots`` knots in normalised action space ``[-1, 1]``. The
-planning model may take coarser physics steps (``plan_substeps`` MuJoCo steps per 0.01 s env step instead of the
-env's 5) -- much cheaper, slightly less accurate; the executed actions always run on the real env.
+Plans are piecewise-linear splines with ``knots`` knots in normalised action space ``[-1, 1]``.
+
+The planning model must match the env's physics: with one 0.01 s step per env step (``plan_substeps=1``) the pen's
+predicted rotation after 15 steps is off by ~0.06 rad, as large as the spread between the sampled plans, so the
+ranking was mostly model error (0/6 final successes, 4 drops on seeds 2000-2005). The default plans with the env's
+own 0.002 s step (``plan_substeps=5``) but drops noslip (no measurable effect here) and caps the Newton solver at
+``plan_solver_iterations=5`` (warm-started from the live ``qacc_warmstart``): pen pose error < 1e-4 rad/m over 15
+steps, about twice the cost of the coarse model. That took seeds 2000-2005 from 0/6 to 2-3/6 and mostly stopped
+the drops. ``plan_threads > 1`` spreads the rollouts over threads (same results, for machines with free cores).
 
 Cost per rollout step (weighted 1 -> 3 over the horizon): ``(1 - axis alignment) + 3 d + 3000 max(d - 0.02, 0)^2
 + 20 [pen dropped]`` with ``d`` the pen's distance to its zone, plus ``smooth * |plan knot step|^2``.
 Pen pose comes straight from its six joints: the zone is the pen body's rest position, so ``d = |translation|``,
 and its axis is ``R0 Rx(a) Ry(b) e_z``.
 
-Deterministic given the seed passed to :meth:`PenMpcExpert.reset` (numpy ``Generator``, single-threaded rollouts).
+Deterministic given the seed passed to :meth:`PenMpcExpert.reset` (numpy ``Generator``; each rollout is
+independent, so threading does not change results). Tried without gain (seeds 2000-2005, exact model): a "hold"
+cost on the pen's angular and linear velocity once aligned (0/6), a bonus for in-success states (1/6).
 """
 
 from __future__ import annotations
@@ -40,15 +48,18 @@ class PenMpcExpert(Controller):
     def __init__(
         self,
         model: mujoco.MjModel,
-        samples: int = 32,
-        horizon: int = 15,
+        samples: int = 24,
+        horizon: int = 20,
         knots: int = 4,
         noise: float = 0.3,
         elites: int = 4,
         iterations: int = 1,
-        plan_substeps: int = 1,
+        plan_substeps: int = 5,
         smooth: float = 0.05,
         action_filter: float = 1.0,
+        plan_noslip: int = 0,
+        plan_threads: int = 1,
+        plan_solver_iterations: int | None = 5,
     ):
         if samples < 2 or horizon < 2 or knots < 2 or not 1 <= elites <= samples:
             raise ValueError(
@@ -64,7 +75,10 @@ class PenMpcExpert(Controller):
         self.plan_substeps = plan_substeps
         self.plan_model = copy.deepcopy(model)
         self.plan_model.opt.timestep = model.opt.timestep * self.frame_skip / plan_substeps
-        self.plan_data = mujoco.MjData(self.plan_model)
+        self.plan_model.opt.noslip_iterations = plan_noslip
+        if plan_solver_iterations is not None:
+            self.plan_model.opt.iterations = plan_solver_iterations
+        self.plan_datas = [mujoco.MjData(self.plan_model) for _ in range(plan_threads)]
         self.nu = model.nu
         lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
         self.ctrl_mean, self.ctrl_half = 0.5 * (lo + hi), 0.5 * (hi - lo)
@@ -108,15 +122,18 @@ class PenMpcExpert(Controller):
         actions = np.clip(np.einsum("hk,nku->nhu", self.interp, plans), -1.0, 1.0)
         ctrl = self.ctrl_mean + actions * self.ctrl_half
         ctrl = np.repeat(ctrl, self.plan_substeps, axis=1)  # [N, H * substeps, nu]
-        states, _ = mujoco.rollout.rollout(self.plan_model, self.plan_data, self.state[None], ctrl)
-        qpos = states[:, self.plan_substeps - 1 :: self.plan_substeps, 1 : 1 + self.plan_model.nq]
-        cost = self._costs(qpos) @ self.weights
+        states, _ = mujoco.rollout.rollout(
+            self.plan_model, self.plan_datas, self.state[None], ctrl, initial_warmstart=self.warmstart[None]
+        )
+        states = states[:, self.plan_substeps - 1 :: self.plan_substeps]
+        cost = self._costs(states[..., 1 : 1 + self.plan_model.nq]) @ self.weights
         steps = np.diff(plans, axis=1)
         return cost + self.smooth * np.square(steps).sum(axis=(1, 2))
 
     def act(self, sim: Any) -> np.ndarray:
         m, d = sim.model, sim.data
         mujoco.mj_getState(m, d, self.state, self.spec)
+        self.warmstart = d.qacc_warmstart.copy()
         mean = self.plan
         for _ in range(self.iterations):
             eps = self.rng.normal(0.0, self.noise, size=(self.samples - 1, self.knots, self.nu))
