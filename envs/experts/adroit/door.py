@@ -1,16 +1,24 @@
-"""Door expert: hook the lever, turn the latch, pull the door ajar, then push it open from behind (privileged state).
+"""Door expert: hook the lever, turn the latch, pull the door ajar, go round it and push it open (privileged state).
 
 The palm (``S_grasp``) is placed by damped-least-squares IK (position + orientation) over the forearm slide, the
-three arm rotations and the two wrist joints. Every hand target is a fixed pose in the *latch* frame, evaluated on a
-scratch copy of the kinematics at a chosen latch angle and door angle: so turning the lever and following the
-door's circle are the same computation with different joint values.
+three arm rotations and the two wrist joints. Grasp targets are a fixed palm pose in the *latch* frame, evaluated on
+a scratch copy of the kinematics at a chosen latch and door angle, so turning the lever and following the door's
+circle are one computation with different joint values; later targets are points in the *door* frame.
 
-Phases (step-timed, with state checks):
-approach above the lever with the fingers hooked (knuckles ~90 deg) -> descend so the fingers hang between lever and
-door -> wrap the fingers -> turn the latch to ~1.6 rad (it must pass ~1.2 rad or the bolt jams the door) -> pull,
-the target following the door at its measured angle plus a lead -> release at ``release_angle`` or on stall (holding
-the lever, the arm cannot follow much past 1 rad) -> straighten the fingers and retreat -> go round the door's free
-edge and push its back face open. Success: door hinge >= 1.35 rad at the last step.
+Phases (step budgets in :data:`STEPS`, with state checks):
+
+1. approach 10 cm above the lever, fingers hooked (knuckles ~90 deg); descend so they hang between lever and door;
+2. wrap the fingers (PIP/DIP ~1.6) and turn the grasp about the latch axis (target 1.9 rad: the latch lags the
+   hand; it must pass ~1.2 rad or the bolt jams the door at ~0.14 rad);
+3. pull: the target follows the door's circle at its measured angle plus a lead, with orientation weighted down
+   (the wrist cannot also follow the door's yaw); the lead drops near the end so the door is not flung into the
+   hand and kicked back shut; ends when the door stops (holding the lever the arm reaches only ~1.05-1.2 rad);
+4. let go: straighten the fingers, back off the lever, move beyond the door's free edge, round it to behind the
+   door, slide along its back face, then press a fixed depth into the back face (with the back of the hand) at the
+   door's current angle -- a steady push that follows the door until it hits its stop.
+
+Success: door hinge >= 1.35 rad at the last of 200 steps. Measured: 100/100 on raw seeds 0-99, 49/50 on seeds
+from 1000 through ``recipes/eval_expert.py``; first success ~157-165 steps.
 """
 
 from __future__ import annotations
@@ -29,14 +37,24 @@ ARM = ("ARTz", "ARRx", "ARRy", "ARRz", "WRJ1", "WRJ0")
 # over a 10 ms step destabilises the light forearm; the wrist is light, so lightly damped.
 GAINS = {"ARTz": (2000, 120), "ARRx": (500, 0), "ARRy": (500, 0), "ARRz": (500, 0), "WRJ1": (30, 0.3),
          "WRJ0": (30, 0.3)}
+#: IK iterations per step (warm started from the previous step's solution, so a few suffice).
+IK_ITERS = 8
 #: Step counts of the phases (``settle``: extra steps on the lever before wrapping; ``stall``: steps without door
 #: progress that end the pull).
-STEPS = {"approach": 20, "descend": 10, "settle": 3, "wrap": 8, "turn": 15, "stall": 5, "back_off": 6, "side": 10,
-         "behind": 12, "slide": 10}
+STEPS = {"approach": 20, "descend": 10, "settle": 3, "wrap": 8, "turn": 15, "stall": 5, "back_off": 10, "side": 10,
+         "behind": 12, "slide": 15}
 
 
 class DoorExpert(Controller):
-    """Scripted door expert for ``AdroitHandDoor-v1``. ``extras()['q_des']`` is the desired joints ``[28]``."""
+    """Scripted door expert for ``AdroitHandDoor-v1``. ``extras()['q_des']`` is the desired joints ``[28]``.
+
+    Geometry arguments are metres in the latch frame (``grasp_offset``: palm from the handle site when grasped) or
+    the door frame (x toward the hinge, y out of the back face; the panel is 0.1 m thick, its free edge at
+    x = -0.25): ``backoff`` (pull away from the lever after letting go), ``clear_x`` (beyond the free edge),
+    ``back`` (palm site to the back of the hand), ``push_gap``/``slide_gap`` (clearance behind the back face while
+    going round / sliding), ``push_x`` and ``push_depth`` (where and how deep the push target sits in the door).
+    ``steps`` overrides entries of :data:`STEPS`.
+    """
 
     extra_specs = {"q_des": (28,)}
 
@@ -52,7 +70,6 @@ class DoorExpert(Controller):
         slow_lead: float = 0.08,
         release_angle: float = 0.9,
         pull_rot_weight: float = 0.1,
-        pull_yaw: float = 1.0,
         finger_kp: float = 5.0,
         backoff: float = 0.1,
         clear_x: float = -0.45,
@@ -62,14 +79,17 @@ class DoorExpert(Controller):
         slide_gap: float = 0.05,
         push_depth: float = 0.08,
         reach_tol: float = 0.07,
+        backoff_tol: float = 0.03,
         steps: dict | None = None,
     ):
+        if model.nu != 28:
+            raise ValueError(f"DoorExpert drives AdroitHandDoor (28 actuators); this model has {model.nu}")
         self.model = model
         self.hand = HandPoser(model, GAINS, finger_kp=finger_kp)
-        self.ik = DlsIk(model, "S_grasp", ARM, rot_weight=0.3, nominal_weight=1e-3, iters=20)
+        self.ik = DlsIk(model, "S_grasp", ARM, rot_weight=0.3, nominal_weight=1e-3, iters=IK_ITERS)
         # While pulling, the palm cannot also follow the door's yaw (the wrist runs into its limit near 0.4 rad):
         # orientation is weighted down so that the hand keeps its hold on the lever's position.
-        self.ik_pull = DlsIk(model, "S_grasp", ARM, rot_weight=pull_rot_weight, nominal_weight=1e-3, iters=20)
+        self.ik_pull = DlsIk(model, "S_grasp", ARM, rot_weight=pull_rot_weight, nominal_weight=1e-3, iters=IK_ITERS)
         self.kin = mujoco.MjData(model)
         self.latch_body, self.door_body = (int(i) for i in name_ids(model, mujoco.mjtObj.mjOBJ_BODY, ["latch", "door"]))
         jd, jl = name_ids(model, mujoco.mjtObj.mjOBJ_JOINT, ["door_hinge", "latch"])
@@ -78,10 +98,10 @@ class DoorExpert(Controller):
         self.grasp = np.asarray(grasp_offset, dtype=float)
         self.above, self.turn_angle, self.unlatched = above, turn_angle, unlatched
         self.pull_lead, self.slow_at, self.slow_lead = pull_lead, slow_at, slow_lead
-        self.pull_yaw = pull_yaw
         self.release_angle, self.backoff, self.clear_x = release_angle, backoff, clear_x
         self.back, self.push_gap, self.push_x = back, push_gap, push_x
-        self.slide_gap, self.push_depth, self.reach_tol = slide_gap, push_depth, reach_tol
+        self.slide_gap, self.push_depth = slide_gap, push_depth
+        self.reach_tol, self.backoff_tol = reach_tol, backoff_tol
         self.steps = dict(STEPS)
         if steps:
             unknown = sorted(set(steps) - set(STEPS))
@@ -128,12 +148,6 @@ class DoorExpert(Controller):
         mujoco.mj_kinematics(self.model, k)
         return k.xmat[self.door_body].reshape(3, 3).T @ (world - k.xpos[self.door_body])
 
-    def _glide(self, goal: np.ndarray, k: int, steps: int) -> np.ndarray:
-        """Straight line from where the phase started (the last waypoint) to ``goal`` over ``steps``."""
-        if k == 0:
-            self.glide_from = self.last_pos.copy()
-        return self.glide_from + (goal - self.glide_from) * min(1.0, (k + 1) / steps)
-
     def reset(self, sim: Any, seed: int) -> None:
         m, d = sim.model, sim.data
         self.t = 0
@@ -147,7 +161,7 @@ class DoorExpert(Controller):
         self.q_arm = self.q_nom.copy()
         self.q_des = np.zeros(m.nu)
         self.best_door, self.stall = 0.0, 0
-        self.log = []
+        self.phase_starts = {"approach": 0}  # phase -> first step (diagnostics)
 
     def _next(self, phase: str) -> None:
         self.phase, self.phase_t = phase, 0
@@ -185,8 +199,6 @@ class DoorExpert(Controller):
             fingers = self.wrapped
             lead = self.pull_lead if door < self.slow_at else self.slow_lead
             pos, rot = self.palm_target(d.qpos, door + lead, self.turn_angle, self.grasp)
-            if self.pull_yaw < 1.0:  # the palm turns with the door only partly (wrist limits)
-                _, rot = self.palm_target(d.qpos, self.pull_yaw * (door + lead), self.turn_angle, self.grasp)
             if door > self.best_door + 0.005:
                 self.best_door, self.stall = door, 0
             else:
@@ -216,14 +228,16 @@ class DoorExpert(Controller):
                 local = np.array([self.push_x, face - self.push_depth, 0.0])
             else:
                 local = np.asarray(goals[p], dtype=float)
-                if np.linalg.norm((palm - local)[:2]) < self.reach_tol or k + 1 >= n[p]:
+                tol = self.backoff_tol if p == "back_off" else self.reach_tol  # clear the lever before moving on
+                if np.linalg.norm((palm - local)[:2]) < tol or k + 1 >= n[p]:
                     self._next({"back_off": "side", "side": "behind", "behind": "slide", "slide": "push"}[p])
             pos = self._door_point(d.qpos, door, local, z=self.rel_z)
         ik = self.ik_pull if p == "pull" else self.ik
         self.q_arm = ik.solve(d.qpos, pos, rot, q_init=self.q_arm, q_nominal=self.q_nom)
         action, self.q_des = self.hand.action(d, self.q_arm, fingers)
-        self.log.append((self.t, p, door, latch))
         self.t += 1
+        if self.phase != p:
+            self.phase_starts[self.phase] = self.t
         self.phase_t = 0 if self.phase != p else self.phase_t + 1
         return action
 
