@@ -98,6 +98,10 @@ class PenMpcExpert(Controller):
     def reset(self, sim: Any, seed: int) -> None:
         m, d = sim.model, sim.data
         self.rng = np.random.default_rng(seed)
+        # The env re-draws the target pen's orientation at every reset by editing model.body_quat, and the target
+        # has a colliding capsule: the planning model must see this episode's target, not the one it was built with.
+        self.plan_model.body_pos[:] = m.body_pos
+        self.plan_model.body_quat[:] = m.body_quat
         top, _ = site_pose(m, d, "target_top")
         bottom, _ = site_pose(m, d, "target_bottom")
         goal = (top - bottom) / np.linalg.norm(top - bottom)
