@@ -115,14 +115,8 @@ class DP4Config(DP3Config):
 
 
 class DP4Loss(CompositeLoss):
-    """:class:`CompositeLoss` that also passes ``set_step`` on to every auxiliary loss that has one (the world
-    model's dynamics schedule then follows the trainer's step exactly, also after a resume)."""
-
-    def set_step(self, step: int) -> None:
-        super().set_step(step)
-        for aux in self.auxiliaries:
-            if hasattr(aux.loss_module, "set_step"):
-                aux.loss_module.set_step(step)
+    """:class:`CompositeLoss` (which passes ``set_step`` on to the world model, so its dynamics schedule follows
+    the trainer's step exactly, also after a resume) with a handle on the world-model loss."""
 
     @property
     def world_model(self) -> DynamicGaussianWorldModelLoss | None:

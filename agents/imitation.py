@@ -36,7 +36,10 @@ from agents.training import (
     seed_everything,
 )
 
-__all__ = ["AgentParts", "DataConfig", "ImitationConfig", "qualify_task", "replace_model", "resolve_run", "run_imitation"]
+__all__ = [
+    "AgentParts", "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
+    "run_imitation",
+]
 
 
 @dataclass
@@ -118,7 +121,8 @@ def _env_observations(keys: Sequence[str], with_pixels: bool) -> tuple[str, ...]
     return tuple(wanted)
 
 
-def _env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, Any]:
+def env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, Any]:
+    """``make_env`` keyword arguments for a run's data settings and the given observation keys."""
     kwargs: dict[str, Any] = dict(
         image_size=cfg.data.image_size, num_points=cfg.data.num_points, observations=tuple(observations)
     )
@@ -152,7 +156,7 @@ def run_imitation(
     t0 = time.perf_counter()
     demo_obs = _env_observations(data_keys, with_pixels=False)
     demos = collect_demos(
-        cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=_env_kwargs(cfg, demo_obs),
+        cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
         min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
     )
     timings["demos_s"] = time.perf_counter() - t0
@@ -182,7 +186,7 @@ def run_imitation(
 
     # 4. closed-loop evaluation through a Collector (same episodes for every agent: EvalConfig seeds them)
     eval_obs = _env_observations(policy.obs_encoder.obs_keys, with_pixels=cfg.eval.save_video)
-    env_factory = functools.partial(make_env, cfg.task, **_env_kwargs(cfg, eval_obs))
+    env_factory = functools.partial(make_env, cfg.task, **env_kwargs(cfg, eval_obs))
     evaluator = Evaluator(env_factory, cfg.eval, out_dir=run_dir / "eval",
                           policy_factory=RecedingHorizonPolicy.from_policy, device=device)
     logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))

@@ -62,7 +62,7 @@ def find_config_class(config_class: str) -> tuple[Any, type]:
 
 
 def _env_kwargs(cfg, observations) -> dict[str, Any]:
-    from agents.imitation import _env_kwargs as imitation_env_kwargs
+    from agents.imitation import env_kwargs as imitation_env_kwargs
 
     if hasattr(cfg, "data"):
         return imitation_env_kwargs(cfg, observations)

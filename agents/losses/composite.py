@@ -58,8 +58,12 @@ class CompositeLoss(LossModule):
         pass
 
     def set_step(self, step: int) -> None:
-        """Tell the schedule which optimisation step comes next (called by the trainer)."""
+        """Tell the schedule which optimisation step comes next (called by the trainer); auxiliary losses with a
+        schedule of their own (``set_step``, e.g. the DP4 world model's dynamics warm-up) get the same step."""
         self.step = int(step)
+        for aux in self.auxiliaries:
+            if hasattr(aux.loss_module, "set_step"):
+                aux.loss_module.set_step(self.step)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         out = self.main(tensordict).clone(False)
