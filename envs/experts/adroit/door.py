@@ -14,11 +14,12 @@ Phases (step budgets in :data:`STEPS`, with state checks):
    (the wrist cannot also follow the door's yaw); the lead drops near the end so the door is not flung into the
    hand and kicked back shut; ends when the door stops (holding the lever the arm reaches only ~1.05-1.2 rad);
 4. let go: straighten the fingers, back off the lever, move beyond the door's free edge, round it to behind the
-   door, slide along its back face, then press a fixed depth into the back face (with the back of the hand) at the
-   door's current angle -- a steady push that follows the door until it hits its stop.
+   door, slide along its back face (the palm keeps its release orientation relative to the door), then press a
+   fixed depth into the back face (with the back of the hand) at the door's current angle -- a steady push that
+   follows the door until it hits its stop.
 
-Success: door hinge >= 1.35 rad at the last of 200 steps. Measured: 100/100 on raw seeds 0-99, 49/50 on seeds
-from 1000 through ``recipes/eval_expert.py``; first success ~157-165 steps.
+Success: door hinge >= 1.35 rad at the last of 200 steps. Measured (tuned on raw gymnasium seeds 0-49): 300/300
+on raw seeds 0-299, 50/50 on env seeds from 1000 through ``recipes/eval_expert.py``; first success ~163 steps.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ class DoorExpert(Controller):
     x = -0.25): ``backoff`` (pull away from the lever after letting go), ``clear_x`` (beyond the free edge),
     ``back`` (palm site to the back of the hand), ``push_gap``/``slide_gap`` (clearance behind the back face while
     going round / sliding), ``push_x`` and ``push_depth`` (where and how deep the push target sits in the door).
-    ``steps`` overrides entries of :data:`STEPS`.
+    ``turn_with_door``: while going round, the palm orientation turns with the door if it moved since the release
+    (else it stays fixed in the world). ``steps`` overrides entries of :data:`STEPS`.
     """
 
     extra_specs = {"q_des": (28,)}
@@ -76,11 +78,12 @@ class DoorExpert(Controller):
         back: float = 0.04,
         push_gap: float = 0.06,
         push_x: float = -0.1,
-        slide_gap: float = 0.05,
+        slide_gap: float = 0.08,
         push_depth: float = 0.08,
         reach_tol: float = 0.07,
         backoff_tol: float = 0.03,
         steps: dict | None = None,
+        turn_with_door: bool = True,
     ):
         if model.nu != 28:
             raise ValueError(f"DoorExpert drives AdroitHandDoor (28 actuators); this model has {model.nu}")
@@ -102,6 +105,7 @@ class DoorExpert(Controller):
         self.back, self.push_gap, self.push_x = back, push_gap, push_x
         self.slide_gap, self.push_depth = slide_gap, push_depth
         self.reach_tol, self.backoff_tol = reach_tol, backoff_tol
+        self.turn_with_door = bool(turn_with_door)
         self.steps = dict(STEPS)
         if steps:
             unknown = sorted(set(steps) - set(STEPS))
@@ -139,6 +143,14 @@ class DoorExpert(Controller):
         if z is not None:
             p[2] = z
         return p
+
+    def _door_rot(self, qpos, door: float) -> np.ndarray:
+        """World rotation ``[3, 3]`` of the door frame with the hinge at ``door``."""
+        k = self.kin
+        k.qpos[:] = qpos
+        k.qpos[self.door_adr] = door
+        mujoco.mj_kinematics(self.model, k)
+        return k.xmat[self.door_body].reshape(3, 3).copy()
 
     def _door_local(self, qpos, door: float, world: np.ndarray) -> np.ndarray:
         """Door-frame coordinates ``[3]`` of a world point, with the hinge at ``door``."""
@@ -207,6 +219,7 @@ class DoorExpert(Controller):
             if (door >= self.release_angle and not moving) or self.stall > n["stall"]:
                 self._next("back_off")
                 palm, self.rel_rot = site_pose(m, d, "S_grasp")
+                self.rel_rot_door = self._door_rot(d.qpos, door).T @ self.rel_rot
                 self.rel_z = palm[2]
                 self.last_pos = self._door_local(d.qpos, door, palm)  # waypoints below are door-frame points
         else:
@@ -215,6 +228,8 @@ class DoorExpert(Controller):
             # the release; the palm keeps its release orientation. A waypoint is done once the palm is within
             # ``reach_tol`` of it (or after its step budget); the servo smooths the jumps between them.
             rot = self.rel_rot
+            if self.turn_with_door and p != "push":  # keep the fingers parallel to the door if it moved
+                rot = self._door_rot(d.qpos, door) @ self.rel_rot_door
             palm = self._door_local(d.qpos, door, site_pose(m, d, "S_grasp")[0])
             if p == "back_off" and k == 0:
                 self.release_local = self.last_pos.copy()
