@@ -24,7 +24,7 @@ on raw seeds 0-299, 50/50 on env seeds from 1000 through ``recipes/eval_expert.p
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -58,7 +58,7 @@ class DoorExpert(Controller):
     (else it stays fixed in the world). ``steps`` overrides entries of :data:`STEPS`.
     """
 
-    extra_specs = {"q_des": (28,)}
+    extra_specs: ClassVar[dict[str, tuple[int, ...]]] = {"q_des": (28,)}
 
     def __init__(
         self,
@@ -134,7 +134,7 @@ class DoorExpert(Controller):
         return pos + rot @ (self.handle_l + offset), rot @ self.palm_rot_l
 
     def _door_point(self, qpos, door: float, local, z: float | None = None) -> np.ndarray:
-        """World point of a door-frame ``local`` ``[3]`` with the hinge at ``door``; optionally at world height ``z``."""
+        """World point of a door-frame ``local`` ``[3]`` with the hinge at ``door`` (optionally at world height ``z``)."""
         k = self.kin
         k.qpos[:] = qpos
         k.qpos[self.door_adr] = door
