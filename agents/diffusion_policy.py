@@ -119,8 +119,9 @@ class DiffusionPolicy(nn.Module):
         ).to(condition.device)
         reuse = getattr(self.noise_net, "reuse_kernels", None)
         with reuse() if reuse is not None and not torch.is_grad_enabled() else contextlib.nullcontext():
-            if reuse is not None and not torch.is_grad_enabled():
-                self.noise_net.plan_conditioning(scheduler.timesteps, condition)
+            plan = getattr(self.noise_net, "plan_conditioning", None)  # optional: precompute per-step FiLM
+            if reuse is not None and plan is not None and not torch.is_grad_enabled():
+                plan(scheduler.timesteps, condition)
             for t in scheduler.timesteps:
                 model_out = self.noise_net(x, t.to(condition.device), condition)
                 x = scheduler.step(model_out, t, x).prev_sample

@@ -270,14 +270,6 @@ class DiffuViewConditionEncoder(nn.Module):
         return self.encode(obs)[0]
 
 
-class _MoEHead(FlatConditionMoENet):
-    """``FlatConditionMoENet`` plus the ``plan_conditioning`` hook ``DiffusionPolicy.sample`` calls on noise nets
-    that have ``reuse_kernels``: the MoE head has nothing to plan (its routing is memoised by ``reuse_kernels``)."""
-
-    def plan_conditioning(self, timesteps, condition) -> None:
-        return None
-
-
 class MoEBalanceLoss(nn.Module):
     """``loss_moe_balance``: the noise network's Switch balance term from its last (training) forward pass.
 
@@ -348,7 +340,7 @@ def make_diffuview_agent(cfg: DiffuViewConfig, shapes: Mapping[str, tuple[int, .
         n_obs_steps=cfg.n_obs_steps, width=cfg.width, depth=cfg.depth, num_heads=cfg.num_heads,
         num_experts=cfg.num_experts, top_k=cfg.moe_top_k, causal=cfg.causal,
     ))
-    head = _MoEHead(net, n_obs_steps=cfg.n_obs_steps, tokens_per_step=encoder.tokens_per_step, with_lang=True)
+    head = FlatConditionMoENet(net, n_obs_steps=cfg.n_obs_steps, tokens_per_step=encoder.tokens_per_step, with_lang=True)
     policy = DiffusionPolicy(
         encoder, head, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
         num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
