@@ -12,8 +12,11 @@ predicted rotation after 15 steps is off by ~0.06 rad, as large as the spread be
 ranking was mostly model error (0/6 final successes, 4 drops on seeds 2000-2005). The default plans with the env's
 own 0.002 s step (``plan_substeps=5``) but drops noslip (no measurable effect here) and caps the Newton solver at
 ``plan_solver_iterations=5`` (warm-started from the live ``qacc_warmstart``): pen pose error < 1e-4 rad/m over 15
-steps, about twice the cost of the coarse model. That took seeds 2000-2005 from 0/6 to 2-3/6 and mostly stopped
-the drops. ``plan_threads > 1`` spreads the rollouts over threads (same results, for machines with free cores).
+steps, 2-4x the cost of the coarse model. On the same seeds (raw gym seeds 2000-2005 plus the first four
+episodes of eval seed 1000) the coarse model got 1/10 final successes with 7 drops, this one 4/10 with 3 drops;
+``recipes/eval_expert.py`` (seeds 1000 and 1010, 10 episodes each) gives only 2/20 = 10%, ~40 s/episode on a
+loaded 2-core machine. The pen is usually turned within ~20-70 steps but then lost again (slides off or rotates
+past the target): holding a tilted, near-upright pen is the open problem. ``plan_threads > 1`` spreads the rollouts over threads (same results, for machines with free cores).
 
 Cost per rollout step (weighted 1 -> 3 over the horizon): ``(1 - axis alignment) + 3 d + 3000 max(d - 0.02, 0)^2
 + 20 [pen dropped]`` with ``d`` the pen's distance to its zone, plus ``smooth * |plan knot step|^2``.
