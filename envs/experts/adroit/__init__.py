@@ -22,7 +22,10 @@ from envs.experts.adroit.pen import PenMpcExpert
 from envs.experts.adroit.relocate import RelocateExpert
 from envs.experts.base import Controller, get_sim, register_expert
 
-__all__ = ["DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
+__all__ = ["EXPERT_VERSION", "DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
+
+#: Part of the demo cache key (``envs.demos``): bump it when a controller changes what it does.
+EXPERT_VERSION = "adroit-1"
 
 
 def _relocate(task_name: str, env: Any) -> Controller:
