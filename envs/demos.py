@@ -26,13 +26,10 @@ replay exactly) -- e.g. to render extra camera views later.
 from __future__ import annotations
 
 import datetime
-import hashlib
 import importlib
-import json
 import os
 import shutil
 import sys
-import uuid
 from collections.abc import Sequence
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
@@ -43,6 +40,18 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from envs.cache_files import (
+    METADATA_FILE,  # noqa: F401 - re-exported: envs.demos.METADATA_FILE
+    STORAGE_DIR,
+    check_checksum,
+    column_manifest,
+    config_hash,
+    open_storage,
+    publish_folder,
+    read_metadata,
+    temp_folder_for,
+    tensors_sha256,
+)
 from envs.experts.base import get_sim
 
 __all__ = [
@@ -56,8 +65,6 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
-STORAGE_DIR = "storage"
-METADATA_FILE = "metadata.json"
 DEFAULT_CACHE = "~/.cache/rl4d/demos"
 
 
@@ -125,8 +132,7 @@ def demo_config(
 
 def demo_cache_key(config: dict) -> str:
     """16 hex digits of the SHA-256 of the canonical JSON of a :func:`demo_config`."""
-    blob = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return config_hash(config)
 
 
 def success_held_at(success: torch.Tensor, min_steps: int) -> int | None:
@@ -149,10 +155,7 @@ def longest_success_run(success: torch.Tensor) -> int:
 
 
 def _checksum(data: TensorDictBase) -> str:
-    h = hashlib.sha256()
-    for key in ("episode", "step", "action"):
-        h.update(np.ascontiguousarray(data.get(key).as_subclass(torch.Tensor).numpy()).tobytes())
-    return h.hexdigest()
+    return tensors_sha256(data.get(key) for key in ("episode", "step", "action"))
 
 
 def _rebuild_hint(path: Path) -> str:
@@ -185,44 +188,13 @@ class DemoDataset:
     def load(cls, path: str | os.PathLike, verify: bool = True) -> DemoDataset:
         """Open a demo folder. Missing/corrupt files raise ``FileNotFoundError``/``ValueError`` naming the file."""
         path = Path(path).expanduser()
-        meta_file = path / METADATA_FILE
-        if not meta_file.is_file():
-            raise FileNotFoundError(f"demo metadata {meta_file} is missing; {_rebuild_hint(path)}")
-        try:
-            metadata = json.loads(meta_file.read_text())
-            num_rows = int(metadata["num_rows"])
-            columns = metadata["columns"]
-        except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(
-                f"demo metadata {meta_file} is unreadable ({err}); {_rebuild_hint(path)}"
-            ) from err
-        if metadata.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{meta_file} has format_version {metadata.get('format_version')}, this rl4d reads {FORMAT_VERSION};"
-                f" {_rebuild_hint(path)}"
-            )
-        storage = path / STORAGE_DIR
-        for key, col in columns.items():
-            file = storage / col["file"]
-            if not file.is_file():
-                raise FileNotFoundError(f"demo column {key!r}: file {file} is missing; {_rebuild_hint(path)}")
-            size = file.stat().st_size
-            if size != col["bytes"]:
-                raise ValueError(
-                    f"demo column {key!r}: file {file} has {size} bytes, expected {col['bytes']} (truncated?); "
-                    f"{_rebuild_hint(path)}"
-                )
-        try:
-            data = TensorDict.load_memmap(storage)[:num_rows]
-        except Exception as err:
-            raise ValueError(
-                f"demo storage {storage} cannot be opened ({err}); {_rebuild_hint(path)}"
-            ) from err
-        if verify and _checksum(data) != metadata.get("checksum"):
-            raise ValueError(
-                f"demo storage {storage} does not match the checksum in {meta_file} (garbled data); "
-                f"{_rebuild_hint(path)}"
-            )
+        hint = _rebuild_hint(path)
+        metadata, (num_rows, columns) = read_metadata(
+            path, "demo", hint, FORMAT_VERSION, lambda m: (int(m["num_rows"]), m["columns"])
+        )
+        data = open_storage(path, columns, "demo", hint)[:num_rows]
+        if verify:
+            check_checksum(path, _checksum(data), metadata, "demo", hint)
         return cls(path, data, metadata)
 
     # ------------------------------------------------------------------ views
@@ -390,22 +362,11 @@ def collect_demos(
         return DemoDataset.load(target)
 
     task_dir.mkdir(parents=True, exist_ok=True)
-    tmp = task_dir / f".tmp-{key}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = temp_folder_for(target)
     try:
         metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress)
         metadata["key"] = key
-        (tmp / METADATA_FILE).write_text(json.dumps(metadata, indent=1))
-        if target.exists():  # rebuild=True: move the old folder aside first, then drop it
-            old = task_dir / f".old-{key}-{uuid.uuid4().hex[:8]}"
-            os.rename(target, old)
-            shutil.rmtree(old, ignore_errors=True)
-        try:
-            os.rename(tmp, target)
-        except OSError:
-            if not target.exists():
-                raise
-            # Another process finished the same key first: keep its (valid) data, drop ours.
-            DemoDataset.load(target)
+        publish_folder(tmp, target, metadata, DemoDataset.load)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return DemoDataset.load(target)
@@ -476,16 +437,7 @@ def _collect_into(
     num_rows = len(buffer)
     del buffer
     data = TensorDict.load_memmap(tmp / STORAGE_DIR)
-    columns = {}
-    for key, tensor in data.items(include_nested=True, leaves_only=True):
-        file = Path(tensor.filename)
-        name = key if isinstance(key, str) else "/".join(key)
-        columns[name] = {
-            "file": str(file.relative_to(tmp / STORAGE_DIR)),
-            "dtype": str(tensor.dtype).removeprefix("torch."),
-            "shape": list(tensor.shape[1:]),
-            "bytes": file.stat().st_size,
-        }
+    columns = column_manifest(data, tmp / STORAGE_DIR, batch_dims=1)
     return {
         "format_version": FORMAT_VERSION,
         "rl4d_version": _rl4d_version(),

@@ -26,12 +26,10 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
-import json
 import math
 import os
 import shutil
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
@@ -41,6 +39,18 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from envs.cache_files import (
+    METADATA_FILE,  # noqa: F401 - re-exported: envs.multiview_data.METADATA_FILE
+    STORAGE_DIR,
+    check_checksum,
+    column_manifest,
+    config_hash,
+    open_storage,
+    publish_folder,
+    read_metadata,
+    temp_folder_for,
+    tensors_sha256,
+)
 from envs.camera_geometry import look_at
 from envs.cameras import CameraSpec, resolve_pose
 from envs.demos import DemoDataset, collect_demos, demo_cache_dir
@@ -57,8 +67,6 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
-STORAGE_DIR = "storage"
-METADATA_FILE = "metadata.json"
 FOLDER_PREFIX = "multiview-"
 VIEW_KEYS = ("rgb", "depth", "intrinsics", "extrinsics")
 
@@ -225,12 +233,8 @@ def _rebuild_hint(path: Path) -> str:
 
 def _checksum(store: TensorDictBase) -> str:
     """SHA-256 over the small columns and the first state's images (cheap; file sizes catch truncation)."""
-    h = hashlib.sha256()
-    for key in ("episode", "step", "intrinsics", "extrinsics"):
-        h.update(np.ascontiguousarray(store.get(key).as_subclass(torch.Tensor).numpy()).tobytes())
-    for key in ("rgb", "depth"):
-        h.update(np.ascontiguousarray(store.get(key)[0].as_subclass(torch.Tensor).numpy()).tobytes())
-    return h.hexdigest()
+    small = [store.get(key) for key in ("episode", "step", "intrinsics", "extrinsics")]
+    return tensors_sha256(small + [store.get(key)[0] for key in ("rgb", "depth")])
 
 
 class MultiViewDataset:
@@ -256,51 +260,22 @@ class MultiViewDataset:
     def load(cls, path: str | os.PathLike, verify: bool = True) -> MultiViewDataset:
         """Open a multi-view folder; missing/damaged files raise ``FileNotFoundError``/``ValueError`` naming them."""
         path = Path(path).expanduser()
-        meta_file = path / METADATA_FILE
-        if not meta_file.is_file():
-            raise FileNotFoundError(f"multi-view metadata {meta_file} is missing; {_rebuild_hint(path)}")
-        try:
-            metadata = json.loads(meta_file.read_text())
-            columns = metadata["columns"]
-            shape = [int(metadata["num_states"]), int(metadata["views_per_state"])]
-        except (ValueError, KeyError, TypeError) as err:
-            raise ValueError(
-                f"multi-view metadata {meta_file} is unreadable ({err}); {_rebuild_hint(path)}"
-            ) from err
-        if metadata.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
-                f"{meta_file} has format_version {metadata.get('format_version')}, this rl4d reads "
-                f"{FORMAT_VERSION}; {_rebuild_hint(path)}"
-            )
-        storage = path / STORAGE_DIR
-        for key, col in columns.items():
-            file = storage / col["file"]
-            if not file.is_file():
-                raise FileNotFoundError(
-                    f"multi-view column {key!r}: file {file} is missing; {_rebuild_hint(path)}"
-                )
-            size = file.stat().st_size
-            if size != col["bytes"]:
-                raise ValueError(
-                    f"multi-view column {key!r}: file {file} has {size} bytes, expected {col['bytes']} "
-                    f"(truncated?); {_rebuild_hint(path)}"
-                )
-        try:
-            store = TensorDict.load_memmap(storage)
-        except Exception as err:
-            raise ValueError(
-                f"multi-view storage {storage} cannot be opened ({err}); {_rebuild_hint(path)}"
-            ) from err
+        hint = _rebuild_hint(path)
+        metadata, (columns, shape) = read_metadata(
+            path,
+            "multi-view",
+            hint,
+            FORMAT_VERSION,
+            lambda m: (m["columns"], [int(m["num_states"]), int(m["views_per_state"])]),
+        )
+        store = open_storage(path, columns, "multi-view", hint)
         if list(store.batch_size) != shape:
             raise ValueError(
-                f"multi-view storage {storage} has shape {list(store.batch_size)}, metadata says {shape}; "
-                f"{_rebuild_hint(path)}"
+                f"multi-view storage {path / STORAGE_DIR} has shape {list(store.batch_size)}, metadata says "
+                f"{shape}; {hint}"
             )
-        if verify and _checksum(store) != metadata.get("checksum"):
-            raise ValueError(
-                f"multi-view storage {storage} does not match the checksum in {meta_file} (garbled data); "
-                f"{_rebuild_hint(path)}"
-            )
+        if verify:
+            check_checksum(path, _checksum(store), metadata, "multi-view", hint)
         return cls(path, store, metadata)
 
     # ------------------------------------------------------------------ views of the data
@@ -422,8 +397,7 @@ def multiview_config(
 
 def multiview_cache_key(config: dict) -> str:
     """16 hex digits of the SHA-256 of the canonical JSON of a :func:`multiview_config`."""
-    blob = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
-    return hashlib.sha256(blob).hexdigest()[:16]
+    return config_hash(config)
 
 
 def _pick_states(demos: DemoDataset, num_states: int, seed: int) -> list[tuple[int, int]]:
@@ -624,7 +598,7 @@ def build_multiview_dataset(
 
     picks = _pick_states(demos, int(num_states), int(seed))
     task_dir.mkdir(parents=True, exist_ok=True)
-    tmp = task_dir / f".tmp-{FOLDER_PREFIX}{key}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = temp_folder_for(target)
     try:
         store, stats = _generate_into(
             tmp / STORAGE_DIR,
@@ -637,15 +611,7 @@ def build_multiview_dataset(
             seed,
             progress,
         )
-        columns = {}
-        for name, tensor in store.items(include_nested=True, leaves_only=True):
-            file = Path(tensor.filename)
-            columns[name] = {
-                "file": str(file.relative_to(tmp / STORAGE_DIR)),
-                "dtype": str(tensor.dtype).removeprefix("torch."),
-                "shape": list(tensor.shape[2:]),
-                "bytes": file.stat().st_size,
-            }
+        columns = column_manifest(store, tmp / STORAGE_DIR, batch_dims=2)
         metadata = {
             "format_version": FORMAT_VERSION,
             "key": key,
@@ -660,17 +626,7 @@ def build_multiview_dataset(
             "checksum": _checksum(store),
         }
         del store
-        (tmp / METADATA_FILE).write_text(json.dumps(metadata, indent=1))
-        if target.exists():  # rebuild=True: move the old folder aside, then drop it
-            old = task_dir / f".old-{FOLDER_PREFIX}{key}-{uuid.uuid4().hex[:8]}"
-            os.rename(target, old)
-            shutil.rmtree(old, ignore_errors=True)
-        try:
-            os.rename(tmp, target)
-        except OSError:
-            if not target.exists():
-                raise
-            MultiViewDataset.load(target)  # another process finished the same key first: keep its data
+        publish_folder(tmp, target, metadata, MultiViewDataset.load)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return MultiViewDataset.load(target)

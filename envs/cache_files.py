@@ -1,0 +1,126 @@
+"""Shared file handling of the on-disk caches (demos, multi-view data): one folder per cache key holding a
+``storage/`` TensorDict memory map and a ``metadata.json`` with a column manifest and a checksum.
+
+Both caches are written to a hidden temp folder beside the target and renamed into place, and checked the same
+way when opened; errors name the damaged file and say how to rebuild (``hint``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+STORAGE_DIR = "storage"
+METADATA_FILE = "metadata.json"
+
+
+def config_hash(config: dict) -> str:
+    """16 hex digits of the SHA-256 of the canonical JSON of ``config`` (a cache key)."""
+    blob = json.dumps(config, sort_keys=True, separators=(",", ":")).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def tensors_sha256(tensors: Iterable[torch.Tensor]) -> str:
+    """SHA-256 (hex) over the raw bytes of CPU tensors, in order (memory-mapped tensors included)."""
+    h = hashlib.sha256()
+    for tensor in tensors:
+        h.update(np.ascontiguousarray(tensor.as_subclass(torch.Tensor).numpy()).tobytes())
+    return h.hexdigest()
+
+
+def column_manifest(data: TensorDictBase, storage: Path, batch_dims: int) -> dict:
+    """``{column: {file, dtype, shape, bytes}}`` of a memory-mapped TensorDict under ``storage``
+    (``shape`` without the ``batch_dims`` leading dims; nested keys joined with ``/``)."""
+    columns = {}
+    for key, tensor in data.items(include_nested=True, leaves_only=True):
+        file = Path(tensor.filename)
+        name = key if isinstance(key, str) else "/".join(key)
+        columns[name] = {
+            "file": str(file.relative_to(storage)),
+            "dtype": str(tensor.dtype).removeprefix("torch."),
+            "shape": list(tensor.shape[batch_dims:]),
+            "bytes": file.stat().st_size,
+        }
+    return columns
+
+
+def read_metadata(
+    path: Path, what: str, hint: str, format_version: int, parse: Callable[[dict], Any]
+) -> tuple[dict, Any]:
+    """``(metadata, parse(metadata))`` of the cache folder ``path``; a missing, unreadable (``parse`` raising
+    ``ValueError``/``KeyError``/``TypeError``) or other-format ``metadata.json`` raises naming the file.
+    ``what`` names the cache in messages (``"demo"``), ``hint`` says how to rebuild."""
+    meta_file = path / METADATA_FILE
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{what} metadata {meta_file} is missing; {hint}")
+    try:
+        metadata = json.loads(meta_file.read_text())
+        parsed = parse(metadata)
+    except (ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{what} metadata {meta_file} is unreadable ({err}); {hint}") from err
+    if metadata.get("format_version") != format_version:
+        raise ValueError(
+            f"{meta_file} has format_version {metadata.get('format_version')}, this rl4d reads {format_version};"
+            f" {hint}"
+        )
+    return metadata, parsed
+
+
+def open_storage(path: Path, columns: dict, what: str, hint: str) -> TensorDictBase:
+    """The memory map ``path/storage`` after checking every manifest column's file exists with its size."""
+    storage = path / STORAGE_DIR
+    for key, col in columns.items():
+        file = storage / col["file"]
+        if not file.is_file():
+            raise FileNotFoundError(f"{what} column {key!r}: file {file} is missing; {hint}")
+        size = file.stat().st_size
+        if size != col["bytes"]:
+            raise ValueError(
+                f"{what} column {key!r}: file {file} has {size} bytes, expected {col['bytes']} (truncated?); "
+                f"{hint}"
+            )
+    try:
+        return TensorDict.load_memmap(storage)
+    except Exception as err:
+        raise ValueError(f"{what} storage {storage} cannot be opened ({err}); {hint}") from err
+
+
+def check_checksum(path: Path, actual: str, metadata: dict, what: str, hint: str) -> None:
+    """Raise ``ValueError`` when ``actual`` differs from the checksum recorded in the metadata."""
+    if actual != metadata.get("checksum"):
+        raise ValueError(
+            f"{what} storage {path / STORAGE_DIR} does not match the checksum in {path / METADATA_FILE} "
+            f"(garbled data); {hint}"
+        )
+
+
+def temp_folder_for(target: Path) -> Path:
+    """A fresh hidden folder name beside ``target`` to write a new cache entry into."""
+    return target.parent / f".tmp-{target.name}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+
+
+def publish_folder(tmp: Path, target: Path, metadata: dict, load: Callable[[Path], Any]) -> None:
+    """Write ``metadata.json`` into ``tmp`` and rename ``tmp`` to ``target`` (an existing ``target`` is moved aside
+    and dropped first). If another process published the same key meanwhile, its folder is kept (``load`` checks
+    it). ``tmp`` is left for the caller to remove."""
+    (tmp / METADATA_FILE).write_text(json.dumps(metadata, indent=1))
+    if target.exists():  # rebuild: move the old folder aside first, then drop it
+        old = target.parent / f".old-{target.name}-{uuid.uuid4().hex[:8]}"
+        os.rename(target, old)
+        shutil.rmtree(old, ignore_errors=True)
+    try:
+        os.rename(tmp, target)
+    except OSError:
+        if not target.exists():
+            raise
+        load(target)  # another process finished the same key first: keep its (valid) data
