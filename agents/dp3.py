@@ -26,10 +26,10 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
-from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.diffusion_policy import DiffusionPolicy
 from agents.losses.diffusion_loss import DiffusionLoss
-from agents.networks.conditional_unet1d import ConditionalUnet1D
 from agents.normalizer import MinMaxNormalizer
+from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
 from encoders.observation import ObservationEncoder
 from encoders.point_cloud import PointCloudEncoder
 from encoders.state import StateEncoder
@@ -65,19 +65,7 @@ class DP3Config:
 
     def __post_init__(self):
         self.down_dims = tuple(self.down_dims)
-        if self.prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
-        factor = 2 ** (len(self.down_dims) - 1)
-        if self.horizon % factor != 0:
-            raise ValueError(f"horizon {self.horizon} must be a multiple of {factor} for down_dims {self.down_dims}")
-        if not (1 <= self.n_obs_steps and 1 <= self.n_action_steps
-                and self.n_obs_steps - 1 + self.n_action_steps <= self.horizon):
-            raise ValueError(
-                f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={self.n_obs_steps}, "
-                f"Ta={self.n_action_steps}, Tp={self.horizon}"
-            )
-        if any(d % self.n_groups for d in self.down_dims):
-            raise ValueError(f"down_dims {self.down_dims} must be divisible by n_groups={self.n_groups}")
+        check_unet_diffusion_config(self)
 
     @classmethod
     def paper(cls, **overrides) -> DP3Config:
@@ -131,13 +119,5 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
         shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
         point_features_key=cfg.point_features_key, point_features_from=cfg.point_cloud_key,
     )
-    net = ConditionalUnet1D(
-        action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
-        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,
-    )
-    policy = DiffusionPolicy(
-        encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
-        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
-        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
-    )
+    policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     return policy, DiffusionLoss(policy)

@@ -31,8 +31,8 @@ from agents.dp3 import DP3Config, obs_shapes
 from agents.imitation import AgentParts
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
-from agents.networks.conditional_unet1d import ConditionalUnet1D
 from agents.normalizer import MinMaxNormalizer
+from agents.unet_diffusion import make_unet_diffusion_policy
 from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
 from encoders.point_cloud import PointCloudEncoder
 from encoders.state import StateEncoder
@@ -169,15 +169,7 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
         glob, shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
         point_cloud_key=cfg.point_cloud_key, global_all_frames=cfg.global_all_frames,
     )
-    net = ConditionalUnet1D(
-        action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
-        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,
-    )
-    policy = DiffusionPolicy(
-        encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
-        num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,
-        prediction_type=cfg.prediction_type, beta_schedule=cfg.beta_schedule, clip_sample=cfg.clip_sample,
-    )
+    policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     diffusion = DiffusionLoss(policy)
     auxiliaries: list[AuxiliaryLoss] = []
     if cfg.world_model != "none":
