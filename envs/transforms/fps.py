@@ -15,7 +15,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs.transforms import Transform
+
+from envs.transforms.point_cloud import ObservationStepTransform
 
 BACKENDS = ("auto", "fpsample", "fpsample_exact", "torch")
 
@@ -115,7 +116,7 @@ def farthest_point_sample(
     return out.reshape(*batch, num, c)
 
 
-class FarthestPointSample(Transform):
+class FarthestPointSample(ObservationStepTransform):
     """Down-sample the dense, masked cloud to ``num_points`` by FPS; replaces ``point_cloud`` with ``[..., N, C]``.
 
     Args:
@@ -146,22 +147,13 @@ class FarthestPointSample(Transform):
         self.num_points, self.backend, self.bucket_height = int(num_points), backend, int(bucket_height)
         self.in_key, self.mask_key, self.out_key, self.keep_mask = in_key, mask_key, out_key, keep_mask
 
-    def _sample(self, td: TensorDictBase) -> TensorDictBase:
+    def _apply(self, td: TensorDictBase) -> TensorDictBase:
         points = td.get(self.in_key)
         mask = td.get(self.mask_key, None)
         td.set(self.out_key, farthest_point_sample(points, self.num_points, mask, self.backend, self.bucket_height))
         if mask is not None and not self.keep_mask:
             del td[self.mask_key]
         return td
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._sample(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._sample(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._sample(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec[self.in_key]

@@ -24,7 +24,24 @@ from torchrl.envs.transforms import Transform
 from envs.camera_geometry import backproject_depth
 
 
-class DepthToPointCloud(Transform):
+class ObservationStepTransform(Transform):
+    """A ``Transform`` that applies one function, :meth:`_apply`, to every step's and every reset's observations
+    (and to a plain tensordict when called directly): the shared shape of the point-cloud transforms."""
+
+    def _apply(self, td: TensorDictBase) -> TensorDictBase:
+        raise NotImplementedError
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._apply(tensordict_reset)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self._apply(tensordict)
+
+
+class DepthToPointCloud(ObservationStepTransform):
     """Back-project depth maps of one or more views into one world-frame cloud (dense, with a validity mask).
 
     Args:
@@ -51,7 +68,7 @@ class DepthToPointCloud(Transform):
         )
         self.out_key, self.mask_key = out_key, mask_key
 
-    def _points(self, td: TensorDictBase) -> TensorDictBase:
+    def _apply(self, td: TensorDictBase) -> TensorDictBase:
         for key in self.in_keys:
             if key not in td.keys():
                 raise KeyError(f"DepthToPointCloud needs {key!r} in the tensordict (has {list(td.keys())})")
@@ -69,15 +86,6 @@ class DepthToPointCloud(Transform):
         td.set(self.mask_key, mask)
         return td
 
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._points(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._points(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._points(tensordict)
-
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         depth_spec = observation_spec[self.depth_key]
         num = 1
@@ -91,7 +99,7 @@ class DepthToPointCloud(Transform):
         return observation_spec
 
 
-class CropPointCloud(Transform):
+class CropPointCloud(ObservationStepTransform):
     """Keep only points inside the axis-aligned box ``box_min <= xyz <= box_max`` (updates the validity mask).
 
     Args:
@@ -115,18 +123,9 @@ class CropPointCloud(Transform):
         self.register_buffer("box_max", hi)
         self.in_key, self.mask_key = in_key, mask_key
 
-    def _crop(self, td: TensorDictBase) -> TensorDictBase:
+    def _apply(self, td: TensorDictBase) -> TensorDictBase:
         xyz = td.get(self.in_key)[..., :3]
         lo, hi = self.box_min.to(xyz), self.box_max.to(xyz)
         inside = ((xyz >= lo) & (xyz <= hi)).all(-1)
         td.set(self.mask_key, td.get(self.mask_key) & inside)
         return td
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._crop(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._crop(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._crop(tensordict)
