@@ -249,7 +249,8 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
 
     Each run dir needs ``evals.jsonl`` and ``config.json`` (the trainer writes both). A group is the tuple of
     ``group_keys`` read from the run config (dotted keys allowed, e.g. ``eval.camera_shift_deg``); the seed is
-    ``train.seed``. Std is the sample std over seeds (0 for one seed).
+    ``train.seed``. Std is the sample std over seeds (0 for one seed). Wall time (demos + training +
+    evaluation) comes from each run's ``run_summary.json`` when it has one.
     """
     if best_k < 1:
         raise ValueError(f"best_k must be >= 1, got {best_k}")
@@ -264,6 +265,8 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
             raise KeyError(f"{rd}/evals.jsonl has no {metric!r}; keys: {sorted(evals[-1]) if evals else []}")
         values = [float(e[metric]) for e in evals if metric in e]
         k = min(best_k, len(values))
+        run_summary = rd / "run_summary.json"  # written by run_imitation after training: wall-clock timings
+        timings = json.loads(run_summary.read_text()).get("timings", {}) if run_summary.exists() else {}
         runs.append({
             "run_dir": str(rd),
             "group": {g: _dotted(cfg, g) for g in group_keys},
@@ -273,6 +276,7 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
             "best_k_used": k,
             "num_evals": len(values),
             "final_step": int(evals[-1]["step"]),
+            "wall_s": float(sum(timings.values())) if timings else None,
         })
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
@@ -281,11 +285,13 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
     for key, members in groups.items():
         f_mean, f_std = _mean_std([m["final"] for m in members])
         b_mean, b_std = _mean_std([m["best_k_mean"] for m in members])
+        walls = [m["wall_s"] for m in members if m["wall_s"] is not None]
         summary.append({
             **dict(zip(group_keys, key)), "seeds": [m["seed"] for m in members],
             "final_mean": f_mean, "final_std": f_std, "best_k_mean": b_mean, "best_k_std": b_std,
             "per_seed_final": [m["final"] for m in members],
             "per_seed_best_k": [m["best_k_mean"] for m in members],
+            "wall_min_mean": float(np.mean(walls)) / 60 if walls else None,
         })
     result = {"metric": metric, "best_k": best_k, "groups": summary, "runs": runs}
     if out_dir is not None:
@@ -303,20 +309,25 @@ def results_table(result: Mapping[str, Any]) -> str:
         return "(no runs)"
     keys = [k for k in groups[0] if k not in _SUMMARY_FIELDS]
     k = result["best_k"]
+    wall = any(g.get("wall_min_mean") is not None for g in groups)
     header = [*keys, "seeds", f"final {result['metric']} (%)", f"mean of best {k} (%)", "per-seed final (%)"]
+    header += ["wall time per seed (min)"] if wall else []
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for g in groups:
         pct = lambda x: f"{100 * x:.1f}"
-        lines.append("| " + " | ".join([
+        cells = [
             *(str(g[c]) for c in keys), str(len(g["seeds"])),
             f"{pct(g['final_mean'])} ± {pct(g['final_std'])}", f"{pct(g['best_k_mean'])} ± {pct(g['best_k_std'])}",
             ", ".join(pct(v) for v in g["per_seed_final"]),
-        ]) + " |")
+        ]
+        if wall:
+            cells.append("-" if g.get("wall_min_mean") is None else f"{g['wall_min_mean']:.1f}")
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 _SUMMARY_FIELDS = {"seeds", "final_mean", "final_std", "best_k_mean", "best_k_std", "per_seed_final",
-                   "per_seed_best_k"}
+                   "per_seed_best_k", "wall_min_mean"}
 
 
 def _dotted(cfg: Mapping[str, Any], key: str) -> Any:

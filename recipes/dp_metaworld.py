@@ -26,11 +26,16 @@ class DPMetaWorldConfig(ImitationConfig):
 
 
 def quick() -> DPMetaWorldConfig:
-    """CPU minutes: small UNet, DP3's short horizon (4/2/3) so it matches DP3's timeline, 84x84 images."""
+    """CPU minutes: small UNet, DP3's short horizon (4/2/3) so it matches DP3's timeline, 84x84 images.
+
+    The ResNet-18 makes a step ~6x dearer than DP3's on CPU (about 1.5 s at batch 32 on one core), so the quick
+    preset gives DP about the CPU time of DP3's quick preset (600 steps at batch 32, ~15-20 min) rather than
+    its step count; ``--train.steps 1500 --train.batch_size 64`` matches DP3 step for step.
+    """
     return DPMetaWorldConfig(
         model=DPConfig.quick(horizon=4, n_obs_steps=2, n_action_steps=3),
         data=DataConfig(num_demos=10, stop_after_success=True),
-        train=TrainConfig(steps=1500, batch_size=64, warmup_steps=100, eval_every=500, checkpoint_every=500),
+        train=TrainConfig(steps=600, batch_size=32, warmup_steps=50, eval_every=300, checkpoint_every=300),
         eval=EvalConfig(episodes=20, best_k=3),
     )
 

@@ -1,7 +1,8 @@
 """Run a wandb-format sweep file locally (offline), or hand it to ``wandb sweep``.
 
     python recipes/sweep.py recipes/sweeps/example_sweep.yaml --dry-run
-    python recipes/sweep.py recipes/sweeps/example_sweep.yaml --recipe recipes/train_dp3.py -- --wandb.mode disabled
+    python recipes/sweep.py recipes/sweeps/example_sweep.yaml --recipe recipes/dp_metaworld.py -- --wandb.mode disabled
+    python recipes/sweep.py recipes/sweeps/dp3_metaworld_table.yaml --run-dir-flag ''   # recipes' own run dirs
     python recipes/sweep.py sweep.yaml --method random --count 8 --seed 0
     python recipes/sweep.py sweep.yaml --wandb            # `wandb sweep sweep.yaml` (needs network for online)
 

@@ -114,6 +114,20 @@ def test_summarize_runs_final_and_best_k_across_seeds(tmp_path):
     assert json.loads((tmp_path / "out" / "results.json").read_text())["best_k"] == 2
 
 
+def test_summarize_runs_reports_wall_time_when_runs_have_it(tmp_path):
+    a = _fake_run(tmp_path, "a0", "dp3", 0, [0.5])
+    b = _fake_run(tmp_path, "a1", "dp3", 1, [0.7])
+    for d, secs in ((a, 600.0), (b, 1200.0)):
+        (d / "run_summary.json").write_text(json.dumps({"timings": {"demos_s": 60.0, "train_and_eval_s": secs - 60}}))
+    res = summarize_runs([a, b], out_dir=tmp_path / "out", best_k=1)
+    assert res["runs"][1]["wall_s"] == pytest.approx(1200.0)
+    assert res["groups"][0]["wall_min_mean"] == pytest.approx(15.0)
+    table = (tmp_path / "out" / "results.md").read_text()
+    assert "wall time per seed (min)" in table and "| 15.0 |" in table
+    bare = summarize_runs([_fake_run(tmp_path, "c0", "dp", 0, [0.1])], best_k=1)
+    assert bare["groups"][0]["wall_min_mean"] is None
+
+
 def test_trainer_and_evaluator_together(tmp_path):
     from _training_toys import ToyLoss, ToyModel, make_batches, small_train_config
 

@@ -27,8 +27,8 @@ def test_example_grid_count_is_product_of_values():
     runs = expand_sweep(spec)
     assert len(runs) == 2 * 3  # train.lr x train.seed; constants add nothing
     assert len({tuple(sorted(r.items())) for r in runs}) == 6
-    assert all(r["train.weight_decay"] == 1e-6 and r["preset"] == "debug" for r in runs)
-    assert runs[0] == {"preset": "debug", "train.lr": 1e-4, "train.seed": 0, "train.weight_decay": 1e-6}
+    assert all(r["train.weight_decay"] == 1e-6 and r["preset"] == "quick" for r in runs)
+    assert runs[0] == {"preset": "quick", "train.lr": 1e-4, "train.seed": 0, "train.weight_decay": 1e-6}
 
 
 def test_random_is_reproducible_and_respects_bounds(tmp_path):
@@ -98,3 +98,20 @@ def test_sweep_overrides_reach_a_real_recipe_cli(tmp_path):
     assert rc == 0
     cfgs = [json.loads(p.read_text()) for p in sorted((tmp_path / "runs" / "s").glob("*/config.json"))]
     assert [c["train"]["lr"] for c in cfgs] == [0.01, 0.02] and all(c["train"]["steps"] == 3 for c in cfgs)
+
+
+@pytest.mark.parametrize("sweep_file", sorted((ROOT / "recipes" / "sweeps").glob("*.yaml")), ids=lambda p: p.stem)
+def test_shipped_sweeps_name_a_real_recipe_and_valid_flags(sweep_file, monkeypatch):
+    """Every run a shipped sweep expands to parses with its program's config (no training is started)."""
+    import importlib
+
+    spec = load_sweep(sweep_file)
+    program = ROOT / spec["program"]
+    assert program.exists(), f"{sweep_file.name}: program {spec['program']} does not exist"
+    module = importlib.import_module(f"recipes.{program.stem}")
+    monkeypatch.setattr(module, "run_imitation", lambda cfg, *args, **kwargs: cfg)
+    for overrides in expand_sweep(spec):
+        cfg = module.main(to_args(overrides))
+        assert cfg.train.seed == overrides.get("train.seed", cfg.train.seed)
+        if "task" in overrides:
+            assert cfg.task.endswith(overrides["task"])

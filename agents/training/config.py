@@ -3,9 +3,9 @@
 A recipe defines one dataclass that subclasses :class:`ExperimentConfig` (adding its model fields), a few preset
 functions, and calls :func:`parse_config`::
 
-    cfg = parse_config(DP3Config, presets={"dp3": dp3_preset, "debug": debug_preset})
+    cfg = parse_config(DP3MetaWorldConfig, presets={"quick": quick, "paper": paper}, default_preset="quick")
 
-    $ python recipes/train_dp3.py --preset debug --train.lr 3e-4 --wandb.mode online --eval.episodes 10
+    $ python recipes/dp3_metaworld.py --preset quick --train.lr 3e-4 --wandb.mode online --eval.episodes 10
 
 Flags are the dotted field paths (``--train.weight_decay`` or ``--train.weight-decay``); booleans take a value
 (``--train.ema False``) so the same ``--key value`` form works for every field, which is what the sweep runner

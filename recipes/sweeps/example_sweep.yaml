@@ -1,13 +1,13 @@
 # A sweep in wandb's format; `python recipes/sweep.py recipes/sweeps/example_sweep.yaml` expands it locally
 # (no network), `--wandb` hands it to `wandb sweep`. Parameter names are the recipe's dotted CLI flags.
-program: recipes/train_dp3.py
+program: recipes/dp3_metaworld.py
 method: grid                 # grid | random (random: --count N --seed S)
 metric:
   name: eval/success_rate
   goal: maximize
 parameters:
   preset:
-    value: debug
+    value: quick
   train.lr:
     values: [1.0e-4, 3.0e-4]
   train.seed:
