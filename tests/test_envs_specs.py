@@ -167,3 +167,27 @@ def test_fused_point_cloud_equals_transform_chain(name, cams):
     finally:
         env.close()
         ref.close()
+
+
+def test_transform_chain_as_a_transformed_env_matches_make_env():
+    """The public transforms wrap an env the TorchRL way (TransformedEnv + Compose, moved with ``.to``), pass the
+    spec check and give make_env's point cloud. (A hook named like ``nn.Module._apply`` once broke ``.to``.)"""
+    from torchrl.envs import Compose, TransformedEnv
+
+    from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample
+
+    name, hw = "metaworld/reach-v3", (40, 48)
+    env = make_env(name, image_size=hw, num_points=N, seed=5)
+    base = make_env(name, image_size=hw, observations=("agent_pos", "pixels", "depth", "intrinsics", "extrinsics"),
+                    seed=5).base_env
+    chained = TransformedEnv(base, Compose(DepthToPointCloud(), CropPointCloud(*env.task.workspace_box),
+                                           FarthestPointSample(N))).to("cpu")
+    try:
+        td, td_chain = env.reset(), chained.reset()
+        assert torch.equal(td["point_cloud"], td_chain["point_cloud"])
+        td["action"] = td_chain["action"] = env.action_spec.zero()
+        assert torch.equal(env.step(td)["next", "point_cloud"], chained.step(td_chain)["next", "point_cloud"])
+        check_env_specs(chained)  # after the comparison: its rollout moves on to later episodes
+    finally:
+        env.close()
+        chained.close()

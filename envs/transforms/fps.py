@@ -147,7 +147,7 @@ class FarthestPointSample(ObservationStepTransform):
         self.num_points, self.backend, self.bucket_height = int(num_points), backend, int(bucket_height)
         self.in_key, self.mask_key, self.out_key, self.keep_mask = in_key, mask_key, out_key, keep_mask
 
-    def _apply(self, td: TensorDictBase) -> TensorDictBase:
+    def _process(self, td: TensorDictBase) -> TensorDictBase:
         points = td.get(self.in_key)
         mask = td.get(self.mask_key, None)
         td.set(self.out_key, farthest_point_sample(points, self.num_points, mask, self.backend, self.bucket_height))

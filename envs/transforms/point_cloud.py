@@ -25,20 +25,20 @@ from envs.camera_geometry import backproject_depth
 
 
 class ObservationStepTransform(Transform):
-    """A ``Transform`` that applies one function, :meth:`_apply`, to every step's and every reset's observations
+    """A ``Transform`` that applies one function, :meth:`_process`, to every step's and every reset's observations
     (and to a plain tensordict when called directly): the shared shape of the point-cloud transforms."""
 
-    def _apply(self, td: TensorDictBase) -> TensorDictBase:
+    def _process(self, td: TensorDictBase) -> TensorDictBase:
         raise NotImplementedError
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._apply(next_tensordict)
+        return self._process(next_tensordict)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._apply(tensordict_reset)
+        return self._process(tensordict_reset)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._apply(tensordict)
+        return self._process(tensordict)
 
 
 class DepthToPointCloud(ObservationStepTransform):
@@ -68,7 +68,7 @@ class DepthToPointCloud(ObservationStepTransform):
         )
         self.out_key, self.mask_key = out_key, mask_key
 
-    def _apply(self, td: TensorDictBase) -> TensorDictBase:
+    def _process(self, td: TensorDictBase) -> TensorDictBase:
         for key in self.in_keys:
             if key not in td.keys():
                 raise KeyError(f"DepthToPointCloud needs {key!r} in the tensordict (has {list(td.keys())})")
@@ -123,7 +123,7 @@ class CropPointCloud(ObservationStepTransform):
         self.register_buffer("box_max", hi)
         self.in_key, self.mask_key = in_key, mask_key
 
-    def _apply(self, td: TensorDictBase) -> TensorDictBase:
+    def _process(self, td: TensorDictBase) -> TensorDictBase:
         xyz = td.get(self.in_key)[..., :3]
         lo, hi = self.box_min.to(xyz), self.box_max.to(xyz)
         inside = ((xyz >= lo) & (xyz <= hi)).all(-1)
