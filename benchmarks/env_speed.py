@@ -5,7 +5,9 @@ variant, then rep 2, ...) so a busy machine slows all of them alike; the median 
 
 * ``raw``: unwrapped gymnasium env ``step`` + ``mujoco.Renderer`` scene update + one ``mjr_render`` reading RGB
   and depth together (same small buffer, no MSAA/shadows/reflections): the floor for an RGB-D env.
+* ``hand``: ``raw`` plus the same point cloud computed by hand in numpy (metres, back-projection, crop, FPS).
 * ``make_env``: RGB-D + camera matrices + 512-point cloud (``env.step`` + ``step_mdp``, as ``rollout`` does).
+  Its ratio to ``raw`` is the whole cost of the point cloud; its ratio to ``hand`` is the framework's overhead.
 * ``rgbd``: ``make_env`` without the point cloud.
 * ``chain``: the public ``DepthToPointCloud -> CropPointCloud -> FarthestPointSample`` transforms on the base env
   (what ``make_env`` did before the fused path; identical observations).
@@ -80,8 +82,14 @@ class RawRunner:
             self.rgb = np.empty((*hw, 3), np.uint8)
             self.z = np.empty(hw, np.float32)
 
+    def make_current(self):
+        """Each runner has its own GL context and the others switch theirs in: render into ours."""
+        if self.r is not None and self.r._gl_context is not None:
+            self.r._gl_context.make_current()
+
     def __call__(self, steps):
         self.env.reset()
+        self.make_current()
         gym_env, d, r = self.sim.gym_env, self.sim.data, self.r
         t0 = time.perf_counter()
         for i in range(steps):
@@ -96,6 +104,47 @@ class RawRunner:
         if self.r is not None:
             self.r.close()
         self.env.close()
+
+
+class HandCloudRunner(RawRunner):
+    """``raw`` plus the same point-cloud work written by hand in numpy: z-buffer to metres, back-projection of the
+    valid pixels through the camera's rays, world transform, workspace crop, 512-point FPS (fpsample, as
+    ``make_env`` uses). ``make_env`` over this ratio is the framework's own overhead (TorchRL step machinery,
+    tensors, specs), with the point cloud's inherent cost on both sides."""
+
+    def __init__(self, task, hw, num_points=512):
+        super().__init__(task, hw)
+        m, cam = self.sim.model, self.cam
+        extent = m.stat.extent
+        self.near, self.far = m.vis.map.znear * extent, m.vis.map.zfar * extent
+        f = 0.5 * hw[0] / np.tan(np.radians(m.cam_fovy[cam]) / 2)
+        v, u = np.mgrid[0:hw[0], 0:hw[1]].astype(np.float32) + 0.5  # pixel centres
+        self.rays = np.stack([(u - hw[1] / 2) / f, (v - hw[0] / 2) / f, np.ones_like(u)], -1).reshape(-1, 3)
+        self.lo, self.hi = (np.asarray(c, np.float32) for c in self.env.task.workspace_box)
+        self.num_points = num_points
+
+    def __call__(self, steps):
+        self.env.reset()
+        self.make_current()
+        gym_env, d, r, cam = self.sim.gym_env, self.sim.data, self.r, self.cam
+        flip = np.diag([1.0, -1.0, -1.0])
+        t0 = time.perf_counter()
+        for i in range(steps):
+            gym_env.step(self.actions[i])
+            r.update_scene(d, cam)
+            mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
+            mujoco.mjr_readPixels(self.rgb, self.z, r._rect, r._mjr_context)
+            rgb = np.flipud(self.rgb).copy()
+            z = np.flipud(self.z).reshape(-1)
+            valid = np.flatnonzero(z > 0)
+            depth = (self.near * self.far / (self.near + z[valid] * (self.far - self.near))).astype(np.float32)
+            rot = (d.cam_xmat[cam].reshape(3, 3) @ flip).astype(np.float32)
+            world = (self.rays[valid] * depth[:, None]) @ rot.T + d.cam_xpos[cam].astype(np.float32)
+            inside = ((world >= self.lo) & (world <= self.hi)).all(1)
+            pts = np.concatenate([world[inside], rgb.reshape(-1, 3)[valid[inside]] / np.float32(255)], 1)
+            if len(pts) > self.num_points:
+                pts = pts[fpsample.bucket_fps_kdline_sampling(pts[:, :3], self.num_points, h=5, start_idx=0)]
+        return steps / (time.perf_counter() - t0)
 
 
 def chain_env(task, hw, num_points=512):
@@ -135,6 +184,7 @@ def main():
         for s in args.sizes:
             hw = (s, s)
             runners[f"raw{s}"] = RawRunner(task, hw)
+            runners[f"hand{s}"] = HandCloudRunner(task, hw)
             runners[f"make_env{s}"] = EnvRunner(make_env(task, image_size=hw, num_points=512, seed=0))
             runners[f"rgbd{s}"] = EnvRunner(make_env(task, image_size=hw, observations=("agent_pos",) + RENDER, seed=0))
             runners[f"chain{s}"] = EnvRunner(chain_env(task, hw))
@@ -156,7 +206,8 @@ def main():
             n, fps_ms = fps_cost(task, (s, s))
             print(
                 f"{task:28s} {s}x{s}: raw {raw:6.1f} steps/s | make_env {med[f'make_env{s}']:6.1f} "
-                f"(ratio {raw / med[f'make_env{s}']:4.2f}) | rgbd {med[f'rgbd{s}']:6.1f} "
+                f"(ratio {raw / med[f'make_env{s}']:4.2f}; vs same cloud by hand {med[f'hand{s}']:6.1f}: "
+                f"{med[f'hand{s}'] / med[f'make_env{s}']:4.2f}) | rgbd {med[f'rgbd{s}']:6.1f} "
                 f"(ratio {raw / med[f'rgbd{s}']:4.2f}) | chain {med[f'chain{s}']:6.1f} "
                 f"(ratio {raw / med[f'chain{s}']:4.2f}) | FPS alone {fps_ms:4.2f} ms on {n} pts "
                 f"({fps_ms * raw / 10:4.1f} % of a raw step)"
