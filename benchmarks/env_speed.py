@@ -15,7 +15,7 @@ variant, then rep 2, ...) so a busy machine slows all of them alike; the median 
 
 Ratios > 1 mean slower than the raw reference. Also: FPS cost alone on the cropped cloud.
 
-    python benchmarks/env_speed.py [--steps 100] [--reps 3]
+    python benchmarks/env_speed.py [--steps 100] [--reps 3] [--clock wall|cpu]
 """
 
 from __future__ import annotations
@@ -39,6 +39,14 @@ from envs import get_sim, make_env  # noqa: E402
 from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample  # noqa: E402
 
 RENDER = ("pixels", "depth", "intrinsics", "extrinsics")
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
+_clock = [time.perf_counter]
+
+
+def clock() -> float:
+    """The benchmark's clock: wall time, or this process's CPU time (all threads, llvmpipe's included), which a
+    busy machine disturbs less."""
+    return _clock[0]()
 
 
 class EnvRunner:
@@ -53,11 +61,11 @@ class EnvRunner:
     def __call__(self, steps):
         env = self.env
         td = env.reset()
-        t0 = time.perf_counter()
+        t0 = clock()
         for i in range(steps):
             td["action"] = self.actions[i]
             td = step_mdp(env.step(td))
-        return steps / (time.perf_counter() - t0)
+        return steps / (clock() - t0)
 
     def close(self):
         self.env.close()
@@ -91,14 +99,14 @@ class RawRunner:
         self.env.reset()
         self.make_current()
         gym_env, d, r = self.sim.gym_env, self.sim.data, self.r
-        t0 = time.perf_counter()
+        t0 = clock()
         for i in range(steps):
             gym_env.step(self.actions[i])
             if r is not None:
                 r.update_scene(d, self.cam)
                 mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
                 mujoco.mjr_readPixels(self.rgb, self.z, r._rect, r._mjr_context)
-        return steps / (time.perf_counter() - t0)
+        return steps / (clock() - t0)
 
     def close(self):
         if self.r is not None:
@@ -128,7 +136,7 @@ class HandCloudRunner(RawRunner):
         self.make_current()
         gym_env, d, r, cam = self.sim.gym_env, self.sim.data, self.r, self.cam
         flip = np.diag([1.0, -1.0, -1.0])
-        t0 = time.perf_counter()
+        t0 = clock()
         for i in range(steps):
             gym_env.step(self.actions[i])
             r.update_scene(d, cam)
@@ -144,7 +152,7 @@ class HandCloudRunner(RawRunner):
             pts = np.concatenate([world[inside], rgb.reshape(-1, 3)[valid[inside]] / np.float32(255)], 1)
             if len(pts) > self.num_points:
                 pts = pts[fpsample.bucket_fps_kdline_sampling(pts[:, :3], self.num_points, h=5, start_idx=0)]
-        return steps / (time.perf_counter() - t0)
+        return steps / (clock() - t0)
 
 
 def chain_env(task, hw, num_points=512):
@@ -177,7 +185,10 @@ def main():
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--tasks", nargs="+", default=["adroit/door", "metaworld/button-press-v3"])
     parser.add_argument("--sizes", nargs="+", type=int, default=[84, 128])
+    parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
+                        help="wall time, or process CPU time (steadier on a shared machine)")
     args = parser.parse_args()
+    _clock[0] = CLOCKS[args.clock]
     torch.set_num_threads(1)
     for task in args.tasks:
         runners = {"state_raw": RawRunner(task, None), "state": EnvRunner(make_env(task, observations=("agent_pos",), seed=0))}
@@ -212,7 +223,8 @@ def main():
                 f"(ratio {raw / med[f'chain{s}']:4.2f}) | FPS alone {fps_ms:4.2f} ms on {n} pts "
                 f"({fps_ms * raw / 10:4.1f} % of a raw step)"
             )
-    print(f"(medians of {args.reps} interleaved repetitions of {args.steps} steps; load {os.getloadavg()[0]:.1f})")
+    print(f"(medians of {args.reps} interleaved repetitions of {args.steps} steps, {args.clock} clock; "
+          f"load {os.getloadavg()[0]:.1f})")
 
 
 if __name__ == "__main__":
