@@ -15,8 +15,10 @@ matrices always agree.
 
 from __future__ import annotations
 
+import atexit
 import math
 import os
+import weakref
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -24,6 +26,29 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
 from envs.camera_geometry import intrinsics_from_fovy, mujoco_camera_to_world  # noqa: E402
+
+_OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
+_exit_hook_registered = False
+
+
+def _close_open_renderers() -> None:
+    """Free the GL contexts still open at interpreter exit, before EGL's own exit hook terminates the display
+    (otherwise every leftover context prints an ``EGL_NOT_INITIALIZED`` traceback from ``__del__``)."""
+    for renderer in list(_OPEN_RENDERERS):
+        try:
+            renderer.close()
+        except Exception:  # pragma: no cover - best effort at exit
+            pass
+
+
+def _track(renderer: MujocoRGBDRenderer) -> None:
+    # atexit runs hooks last-in first-out and EGL registers eglTerminate when its first context is made, so ours
+    # is registered after that (here, after a context exists) to run before it.
+    global _exit_hook_registered
+    _OPEN_RENDERERS.add(renderer)
+    if not _exit_hook_registered:
+        atexit.register(_close_open_renderers)
+        _exit_hook_registered = True
 
 
 class MujocoRGBDRenderer:
@@ -67,6 +92,7 @@ class MujocoRGBDRenderer:
         self.znear = float(model.vis.map.znear * extent)
         self.zfar = float(model.vis.map.zfar * extent)
         self._transparent = self._visible_transparent_geoms() if opaque_depth else np.zeros(0, dtype=np.int64)
+        _track(self)
 
     # ------------------------------------------------------------------ helpers
     def _visible_transparent_geoms(self) -> np.ndarray:

@@ -191,3 +191,17 @@ def test_transform_chain_as_a_transformed_env_matches_make_env():
     finally:
         env.close()
         chained.close()
+
+
+def test_envs_left_open_exit_without_egl_errors():
+    """A script that never closes its envs exits cleanly: open GL contexts are freed before EGL shuts down."""
+    import subprocess
+    import sys
+
+    code = ("from envs import make_env\n"
+            "envs = [make_env('adroit/door', image_size=(16, 16), seed=0) for _ in range(2)]\n"
+            "envs[0].reset()\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "MUJOCO_GL": "egl"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "EGL" not in proc.stderr and "Exception ignored" not in proc.stderr, proc.stderr[-2000:]
