@@ -141,7 +141,7 @@ class Evaluator:
         batched = len(env.batch_size) > 0
         collector = Collector(env, policy, frames_per_batch=n * T, total_frames=-1, reset_at_each_iter=True,
                               policy_device=self.device, env_device=env.device, storing_device="cpu",
-                              auto_register_policy_transforms=True)
+                              auto_register_policy_transforms=True, trust_policy=True)
         episodes: list[dict[str, Any]] = []
         video = None
         try:
