@@ -2,9 +2,12 @@
 
     python recipes/results_table.py runs/dp3/metaworld_*/seed* --best_k 3 --out_dir runs/tables/dp3_metaworld
     python recipes/results_table.py runs/dp3/metaworld_*/seed* runs/dp/metaworld_*/seed* --metric success_rate_any
+    python recipes/results_table.py runs/dp3/metaworld_*/seed* runs/dp/metaworld_*/seed* --plot docs/results/mw.png
 
 Reads each run dir's ``evals.jsonl``, ``config.json`` and ``run_summary.json`` (``agents.evaluation.summarize_runs``)
-and prints the Markdown table; with ``--out_dir`` also writes ``results.json`` / ``results.md`` there.
+and prints the Markdown table; with ``--out_dir`` also writes ``results.json`` / ``results.md`` there, and with
+``--plot`` a bar chart (one group of bars per task, one bar per agent: mean over seeds, sample std as error bar,
+each seed's value as a dot).
 ``success_rate`` is success at an episode's last step; ``success_rate_any`` at any step (DP3's MetaWorld count).
 """
 from __future__ import annotations
@@ -18,18 +21,57 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from agents.evaluation import results_table, summarize_runs  # noqa: E402
 
 
+def plot_groups(result: dict, path: str | Path) -> Path:
+    """Bar chart of ``summarize_runs`` groups: x = task, one bar per agent (final success, mean +- std over seeds)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    groups = result["groups"]
+    tasks = sorted({g["task"] for g in groups})
+    agents = sorted({g["agent"] for g in groups})
+    width = 0.8 / len(agents)
+    fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(tasks), 3.4), dpi=120)
+    for i, agent in enumerate(agents):
+        for j, task in enumerate(tasks):
+            g = next((g for g in groups if g["agent"] == agent and g["task"] == task), None)
+            if g is None:
+                continue
+            x = j + (i - (len(agents) - 1) / 2) * width
+            ax.bar(x, 100 * g["final_mean"], width * 0.9, yerr=100 * g["final_std"] if len(g["seeds"]) > 1 else None,
+                   capsize=3, color=f"C{i}", label=agent if j == 0 else None)
+            vals = 100 * np.asarray(g["per_seed_final"])
+            ax.scatter(np.full(len(vals), x), vals, s=10, color="black", zorder=3)
+    ax.set_xticks(range(len(tasks)))
+    ax.set_xticklabels([t.split("/")[-1] for t in tasks])
+    ax.set_ylabel(f"final {result['metric']} (%)")
+    ax.set_ylim(0, 105)
+    ax.legend(frameon=False, fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("run_dirs", nargs="+", help="run dirs (each with evals.jsonl and config.json)")
     ap.add_argument("--best_k", type=int, default=3, help="mean of the best K evaluations per run")
     ap.add_argument("--metric", default="success_rate", help="evals.jsonl field: success_rate | success_rate_any")
     ap.add_argument("--out_dir", default=None, help="also write results.json / results.md here")
+    ap.add_argument("--plot", default=None, help="also save a bar chart (PNG) of the final success per task/agent")
     args = ap.parse_args(argv)
     missing = [d for d in args.run_dirs if not (Path(d) / "evals.jsonl").exists()]
     if missing:
         raise SystemExit(f"error: no evals.jsonl in {missing} (unfinished or not a run dir)")
     result = summarize_runs(sorted(args.run_dirs), out_dir=args.out_dir, best_k=args.best_k, metric=args.metric)
     print(results_table(result))
+    if args.plot:
+        print(f"[rl4d] plot: {plot_groups(result, args.plot)}")
     return result
 
 

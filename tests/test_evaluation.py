@@ -4,6 +4,8 @@ from __future__ import annotations
 import functools
 import json
 import os
+import sys
+from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -162,3 +164,18 @@ def test_receding_horizon_policy_runs_in_the_evaluator(tmp_path):
     assert res["episodes"] == 2 and all(e["length"] == 6 for e in res["per_episode"])
     # plans at steps 0 and 3 (Ta=3) for both copies at once, plus the Collector's one-off spec probe
     assert 2 <= len(calls) <= 3 and calls[-1] == (2, 2, 4)  # [n_envs, To, agent_pos]
+
+
+def test_results_table_cli_writes_table_and_plot(tmp_path, capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
+    from results_table import main as results_main
+
+    runs = [_fake_run(tmp_path, f"r{s}", agent, s, [0.2 * s, 0.1 + 0.2 * s]) for s in (0, 1) for agent in ("dp3",)]
+    runs.append(_fake_run(tmp_path, "d0", "dp", 0, [0.0, 0.05]))
+    res = results_main([str(r) for r in runs] + ["--best_k", "1", "--out_dir", str(tmp_path / "out"),
+                                                 "--plot", str(tmp_path / "out" / "bars.png")])
+    assert {g["agent"] for g in res["groups"]} == {"dp3", "dp"}
+    assert (tmp_path / "out" / "results.md").exists() and (tmp_path / "out" / "bars.png").stat().st_size > 1000
+    assert "| dp3 |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="no evals.jsonl"):
+        results_main([str(tmp_path / "nowhere")])
