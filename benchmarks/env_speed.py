@@ -98,7 +98,7 @@ class RawRunner:
     def __call__(self, steps):
         self.env.reset()
         self.make_current()
-        gym_env, d, r = self.sim.gym_env, self.sim.data, self.r
+        gym_env, d, r, after_render = self.sim.gym_env, self.sim.data, self.r, self.after_render
         t0 = clock()
         for i in range(steps):
             gym_env.step(self.actions[i])
@@ -106,7 +106,11 @@ class RawRunner:
                 r.update_scene(d, self.cam)
                 mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
                 mujoco.mjr_readPixels(self.rgb, self.z, r._rect, r._mjr_context)
+                after_render()
         return steps / (clock() - t0)
+
+    def after_render(self):
+        """Work on the frame just read into ``self.rgb`` / ``self.z`` (none for the raw reference)."""
 
     def close(self):
         if self.r is not None:
@@ -130,29 +134,21 @@ class HandCloudRunner(RawRunner):
         self.rays = np.stack([(u - hw[1] / 2) / f, (v - hw[0] / 2) / f, np.ones_like(u)], -1).reshape(-1, 3)
         self.lo, self.hi = (np.asarray(c, np.float32) for c in self.env.task.workspace_box)
         self.num_points = num_points
+        self.flip = np.diag([1.0, -1.0, -1.0])
 
-    def __call__(self, steps):
-        self.env.reset()
-        self.make_current()
-        gym_env, d, r, cam = self.sim.gym_env, self.sim.data, self.r, self.cam
-        flip = np.diag([1.0, -1.0, -1.0])
-        t0 = clock()
-        for i in range(steps):
-            gym_env.step(self.actions[i])
-            r.update_scene(d, cam)
-            mujoco.mjr_render(r._rect, r.scene, r._mjr_context)
-            mujoco.mjr_readPixels(self.rgb, self.z, r._rect, r._mjr_context)
-            rgb = np.flipud(self.rgb).copy()
-            z = np.flipud(self.z).reshape(-1)
-            valid = np.flatnonzero(z > 0)
-            depth = (self.near * self.far / (self.near + z[valid] * (self.far - self.near))).astype(np.float32)
-            rot = (d.cam_xmat[cam].reshape(3, 3) @ flip).astype(np.float32)
-            world = (self.rays[valid] * depth[:, None]) @ rot.T + d.cam_xpos[cam].astype(np.float32)
-            inside = ((world >= self.lo) & (world <= self.hi)).all(1)
-            pts = np.concatenate([world[inside], rgb.reshape(-1, 3)[valid[inside]] / np.float32(255)], 1)
-            if len(pts) > self.num_points:
-                pts = pts[fpsample.bucket_fps_kdline_sampling(pts[:, :3], self.num_points, h=5, start_idx=0)]
-        return steps / (clock() - t0)
+    def after_render(self):
+        d, cam = self.sim.data, self.cam
+        rgb = np.flipud(self.rgb).copy()
+        z = np.flipud(self.z).reshape(-1)
+        valid = np.flatnonzero(z > 0)
+        depth = (self.near * self.far / (self.near + z[valid] * (self.far - self.near))).astype(np.float32)
+        rot = (d.cam_xmat[cam].reshape(3, 3) @ self.flip).astype(np.float32)
+        world = (self.rays[valid] * depth[:, None]) @ rot.T + d.cam_xpos[cam].astype(np.float32)
+        inside = ((world >= self.lo) & (world <= self.hi)).all(1)
+        pts = np.concatenate([world[inside], rgb.reshape(-1, 3)[valid[inside]] / np.float32(255)], 1)
+        if len(pts) > self.num_points:
+            pts = pts[fpsample.bucket_fps_kdline_sampling(pts[:, :3], self.num_points, h=5, start_idx=0)]
+        return pts
 
 
 def chain_env(task, hw, num_points=512):
