@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import os
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -58,6 +58,13 @@ class ViewShiftConfig:
             raise ValueError("give at least one run dir: --run_dirs RUN [RUN ...] (or --merge OUT_DIR ...)")
         if self.run_dirs and self.merge:
             raise ValueError("--run_dirs evaluates, --merge combines earlier results: give one of them")
+        if self.merge:
+            evaluation_only = [f.name for f in fields(self) if f.name not in ("merge", "out_dir", "run_dirs")
+                               and getattr(self, f.name) != f.default]
+            if evaluation_only:
+                raise ValueError(f"--merge takes angles, episodes and seed from the merged files and evaluates "
+                                 f"nothing, so {', '.join('--' + n for n in evaluation_only)} would be ignored: "
+                                 "drop them (or evaluate with --run_dirs)")
         if not self.angles:
             raise ValueError("give at least one angle: --angles 0 30 60")
         if self.which not in ("ema", "model"):
@@ -110,7 +117,11 @@ def merge_results(paths: tuple[str, ...]) -> tuple[list[dict], tuple[float, ...]
             raise ValueError(f"{path} was evaluated with (angles, episodes, seed) = {this}, the others with {setting}: "
                              "only evaluations of the same episodes can share a table")
         setting = this
-        records += data["runs"]
+        for run in data["runs"]:
+            if any(r["run_dir"] == run["run_dir"] for r in records):
+                raise ValueError(f"{run['run_dir']} appears twice among the merged files (again in {path}); "
+                                 "an earlier --merge output would count its runs twice: list each evaluation once")
+            records.append(run)
     return records, *setting
 
 

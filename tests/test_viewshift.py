@@ -83,6 +83,10 @@ def test_merge_combines_earlier_evaluations_and_refuses_different_episodes(tmp_p
         viewshift_eval.main(["--merge", str(tmp_path / "nowhere"), "--out_dir", str(tmp_path / "bad")])
     with pytest.raises(ValueError, match="one of them"):
         viewshift_eval.ViewShiftConfig(run_dirs=("x",), merge=(a,))
+    with pytest.raises(ValueError, match="--angles, --episodes would be ignored"):
+        viewshift_eval.ViewShiftConfig(merge=(a,), angles=(0.0, 30.0), episodes=10)
+    with pytest.raises(ValueError, match="appears twice"):  # a merged table merged again with its sources
+        viewshift_eval.main(["--merge", a, str(tmp_path / "all"), "--out_dir", str(tmp_path / "bad")])
 
 
 TINY = [
