@@ -27,10 +27,11 @@ from __future__ import annotations
 
 import datetime
 import importlib
+import json
 import os
 import shutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Any
@@ -95,7 +96,10 @@ def _canonical(obj: Any) -> Any:
 
 
 def expert_version(task: str) -> str:
-    """``EXPERT_VERSION`` of the module that registers the task's expert (``"unversioned"`` if it has none)."""
+    """``EXPERT_VERSION`` of the module that registers the task's expert (``"unversioned"`` if it has none).
+
+    A module may version its experts one by one with a ``{task: version}`` mapping, so changing one controller
+    does not invalidate the cached demos of the others."""
     from envs.experts import base
 
     base._load_builtin_experts()
@@ -103,7 +107,8 @@ def expert_version(task: str) -> str:
     if factory is None:
         return "no-expert"
     module = sys.modules.get(getattr(factory, "__module__", ""), None)
-    return str(getattr(module, "EXPERT_VERSION", "unversioned"))
+    version = getattr(module, "EXPERT_VERSION", "unversioned")
+    return str(version.get(task, "unversioned") if isinstance(version, Mapping) else version)
 
 
 def demo_config(
@@ -360,6 +365,11 @@ def collect_demos(
     target = task_dir / key
     if target.exists() and not rebuild:
         return DemoDataset.load(target)
+    superset = None if rebuild else _cached_superset(task_dir, config)
+    if superset is not None:
+        if progress:
+            print(f"[rl4d] demos: reusing {superset} (the same episodes, recorded with more observations)")
+        return DemoDataset.load(superset)
 
     task_dir.mkdir(parents=True, exist_ok=True)
     tmp = temp_folder_for(target)
@@ -370,6 +380,26 @@ def collect_demos(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return DemoDataset.load(target)
+
+
+def _cached_superset(task_dir: Path, config: dict) -> Path | None:
+    """A cached demo folder of the same episodes whose observations include ``config``'s, or None.
+
+    Observations are rendered from the simulator state and consume no randomness, so a column of such a set
+    equals the column a fresh collection would record (tests/test_demos.py checks it); reusing it spares the
+    expert's run (minutes per episode for the pen MPC). Its extra columns are simply not read."""
+    wanted = set(config["env_kwargs"].get("observations", ()))
+    rest = {**config, "env_kwargs": {k: v for k, v in config["env_kwargs"].items() if k != "observations"}}
+    for meta_path in sorted(task_dir.glob("*/metadata.json")):
+        try:
+            other = json.loads(meta_path.read_text())["config"]
+        except (OSError, ValueError, KeyError, TypeError):
+            continue  # a broken folder is reported when it is asked for by its own key, not here
+        kwargs = dict(other.get("env_kwargs", {}))
+        observations = set(kwargs.pop("observations", ()))
+        if wanted and wanted <= observations and {**other, "env_kwargs": kwargs} == rest:
+            return meta_path.parent
+    return None
 
 
 def _collect_into(

@@ -194,6 +194,27 @@ def test_rendered_demos_replay_to_identical_observations(tmp_path):
         assert torch.equal(rows[key], ep[key].as_subclass(torch.Tensor)), key
 
 
+def test_a_cached_superset_of_observations_serves_a_subset(tmp_path, monkeypatch):
+    """The same episodes with fewer observations reuse the richer cached set instead of running the expert again,
+    and its columns equal a fresh collection's; any other difference (image size) still collects."""
+    full = collect_demos(TASK, 1, seed=0, env_kwargs=RENDER_KWARGS, cache_dir=tmp_path, progress=False)
+    subset = {**RENDER_KWARGS, "observations": ("point_cloud", "agent_pos")}
+
+    def boom(*args, **kwargs):
+        raise AssertionError("collected again instead of reusing the superset")
+
+    with monkeypatch.context() as m:
+        m.setattr(demos, "_collect_into", boom)
+        reused = collect_demos(TASK, 1, seed=0, env_kwargs=subset, cache_dir=tmp_path, progress=False)
+        assert reused.path == full.path
+        with pytest.raises(AssertionError, match="collected again"):
+            collect_demos(TASK, 1, seed=0, env_kwargs={**subset, "image_size": (24, 24)}, cache_dir=tmp_path,
+                          progress=False)
+    fresh = collect_demos(TASK, 1, seed=0, env_kwargs=subset, cache_dir=tmp_path / "fresh", progress=False)
+    for key in ("point_cloud", "agent_pos", "action", "success"):
+        assert torch.equal(fresh.data[key], reused.data[key]), key
+
+
 def test_stop_after_success_ends_episodes_once_success_is_held(state_demos, tmp_path):
     ds = collect_demos(
         TASK,

@@ -24,8 +24,9 @@ from envs.experts.base import Controller, get_sim, register_expert
 
 __all__ = ["EXPERT_VERSION", "DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
 
-#: Part of the demo cache key (``envs.demos``): bump it when a controller changes what it does.
-EXPERT_VERSION = "adroit-1"
+#: Part of the demo cache key (``envs.demos``), per task: bump a task's entry when its controller changes what it does.
+EXPERT_VERSION = {"adroit/door": "adroit-1", "adroit/hammer": "adroit-1", "adroit/relocate": "adroit-1",
+                  "adroit/pen": "adroit-pen-2"}  # pen-2: holds the pen once it has been at the goal (hold_after)
 
 
 def _relocate(task_name: str, env: Any) -> Controller:
