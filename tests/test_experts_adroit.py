@@ -38,7 +38,7 @@ def test_relocate_expert_succeeds_and_is_deterministic():
 
 
 def _pen_small(task, env):
-    return ExpertPolicy(pen_expert_factory(samples=8, horizon=6, knots=3)(task, env), env)
+    return ExpertPolicy(pen_expert_factory(samples=8, horizon=6, knots=3, iterations=1)(task, env), env)
 
 
 def test_pen_expert_is_deterministic_given_seed():
@@ -72,7 +72,7 @@ def test_pen_expert_reorients_pen_with_reduced_budget():
     success is low and seed-dependent (2/20 on recipes/eval_expert.py seeds 1000/1010), so no seed is a reliable
     success check: success is measured by recipes/eval_expert.py, not here."""
     env = make_env("adroit/pen", observations=("agent_pos",), seed=1000)
-    policy = ExpertPolicy(pen_expert_factory(samples=12, horizon=12, knots=3)("adroit/pen", env), env)
+    policy = ExpertPolicy(pen_expert_factory(samples=12, horizon=12, knots=3, iterations=1)("adroit/pen", env), env)
     data = get_sim(env).data
     td = env.reset()
     start = _pen_alignment(data)
@@ -82,6 +82,40 @@ def test_pen_expert_reorients_pen_with_reduced_budget():
         best = max(best, _pen_alignment(data))
     assert best > start + 0.8 and best > 0.8, f"alignment only went from {start:.2f} to {best:.2f}"
     assert data.body("Object").xpos[2] > 0.2, "the pen fell out of the hand"
+    env.close()
+
+
+def test_pen_expert_holds_the_pen_at_the_goal_and_plans_again_when_it_drifts():
+    """Once the pen has been at the goal for ``hold_after`` steps the expert repeats its last action (no planning);
+    when the alignment falls below ``hold_exit`` it plans again. The goal is set to the pen's rest axis, so the
+    pen starts at it."""
+    from envs.experts.adroit import PenMpcExpert
+
+    env = make_env("adroit/pen", observations=("agent_pos",), seed=5)
+    env.reset()
+    sim = get_sim(env)
+    expert = PenMpcExpert(sim.model, samples=4, horizon=4, knots=2, hold_after=3)
+    expert.reset(sim, seed=0)
+    expert.goal_local = np.array([0.0, 0.0, 1.0])  # the pen body's own axis: aligned from the first step
+    actions, holding = [], []
+    for _ in range(8):
+        actions.append(expert.act(sim))
+        holding.append(float(expert.extras()["holding"][0]))
+        sim.gym_env.step(actions[-1])
+    assert holding == [0.0, 0.0, 0.0] + [1.0] * 5
+    for held in actions[3:]:
+        np.testing.assert_array_equal(held, actions[2])
+    expert.goal_local = np.array([0.0, np.sin(0.4), np.cos(0.4)])  # alignment cos(0.4) = 0.92 < hold_exit
+    expert.act(sim)
+    assert expert.extras()["holding"][0] == 0.0
+    never = PenMpcExpert(sim.model, samples=4, horizon=4, knots=2, hold_after=None)
+    never.reset(sim, seed=0)
+    never.goal_local = np.array([0.0, 0.0, 1.0])
+    for _ in range(5):
+        never.act(sim)
+    assert never.extras()["holding"][0] == 0.0
+    with pytest.raises(ValueError, match="hold_exit"):
+        PenMpcExpert(sim.model, hold_enter=0.96, hold_exit=0.97)
     env.close()
 
 

@@ -13,10 +13,20 @@ ranking was mostly model error (0/6 final successes, 4 drops on seeds 2000-2005)
 own 0.002 s step (``plan_substeps=5``) but drops noslip (no measurable effect here) and caps the Newton solver at
 ``plan_solver_iterations=5`` (warm-started from the live ``qacc_warmstart``): pen pose error < 1e-4 rad/m over 15
 steps, 2-4x the cost of the coarse model. On the same seeds (raw gym seeds 2000-2005 plus the first four
-episodes of eval seed 1000) the coarse model got 1/10 final successes with 7 drops, this one 4/10 with 3 drops;
-``recipes/eval_expert.py`` (seeds 1000 and 1010, 10 episodes each) gives only 2/20 = 10%, ~40 s/episode on a
-loaded 2-core machine. The pen is usually turned within ~20-70 steps but then lost again (slides off or rotates
-past the target): holding a tilted, near-upright pen is the open problem. ``plan_threads > 1`` spreads the rollouts over threads (same results, for machines with free cores).
+episodes of eval seed 1000) the coarse model got 1/10 final successes with 7 drops, this one 4/10 with 3 drops.
+With 24 samples x 1 iteration, ``recipes/eval_expert.py`` (seeds 1000 and 1010, 10 episodes each) gave 2/20 =
+10%; the default now samples 48 plans and refits twice per step (4x the rollouts): 7/20 = 35% (6/10 and 1/10) on
+the same episodes, 55-61 s per episode on the shared 2-core CPU. The pen is usually turned within ~20-70 steps;
+the failures are drops while turning (the rotation trades away the distance term; seeds needing >100 deg) and
+turns that stall at alignment ~0.8. More samples alone did not fix those (96 x 2: still 0/2 on raw gym seeds 1002
+and 1003). ``plan_threads > 1`` spreads the rollouts over threads (same results, for machines with free cores).
+
+Holding (``hold_after``): once the pen has met the success test for ``hold_after`` consecutive steps with
+alignment >= ``hold_enter``, the expert repeats its last action instead of planning -- the servos keep the grasp
+and the pen rests -- and plans again (warm-started from a constant plan at the held action) if the alignment falls
+below ``hold_exit`` or the pen leaves the zone. Success rate is unchanged (3/6 with or without it on raw seeds
+2000-2005) but successful episodes cost 2-4x less (11-27 s instead of 46-52 s), and demos record a still hand
+instead of sampling noise. A dropped pen (below the palm) is not planned for either: no plan brings it back.
 
 Cost per rollout step (weighted 1 -> 3 over the horizon): ``(1 - axis alignment) + 3 d + 3000 max(d - 0.02, 0)^2
 + 20 [pen dropped]`` with ``d`` the pen's distance to its zone, plus ``smooth * |plan knot step|^2``.
@@ -25,7 +35,8 @@ and its axis is ``R0 Rx(a) Ry(b) e_z``.
 
 Deterministic given the seed passed to :meth:`PenMpcExpert.reset` (numpy ``Generator``; each rollout is
 independent, so threading does not change results). Tried without gain (seeds 2000-2005, exact model): a "hold"
-cost on the pen's angular and linear velocity once aligned (0/6), a bonus for in-success states (1/6).
+cost on the pen's angular and linear velocity once aligned (0/6), a bonus for in-success states (1/6); the angle
+(arccos) instead of 1 - cos as the alignment cost (1/6 on six seeds the default planner failed, vs 2/5 for 48 x 2).
 """
 
 from __future__ import annotations
@@ -46,34 +57,41 @@ __all__ = ["PenMpcExpert"]
 class PenMpcExpert(Controller):
     """Sampling MPC for ``AdroitHandPen-v1``. Budget: ``samples`` rollouts of ``horizon`` env steps per step."""
 
-    extra_specs = {"plan_cost": (1,)}
+    extra_specs = {"plan_cost": (1,), "holding": (1,)}
 
     def __init__(
         self,
         model: mujoco.MjModel,
-        samples: int = 24,
+        samples: int = 48,
         horizon: int = 20,
         knots: int = 4,
         noise: float = 0.3,
         elites: int = 4,
-        iterations: int = 1,
+        iterations: int = 2,
         plan_substeps: int = 5,
         smooth: float = 0.05,
         action_filter: float = 1.0,
         plan_noslip: int = 0,
         plan_threads: int = 1,
         plan_solver_iterations: int | None = 5,
+        hold_after: int | None = 10,
+        hold_enter: float = 0.975,
+        hold_exit: float = 0.965,
     ):
         if samples < 2 or horizon < 2 or knots < 2 or not 1 <= elites <= samples:
             raise ValueError(
                 f"need samples >= 2, horizon >= 2, knots >= 2, 1 <= elites <= samples; got samples={samples}, "
                 f"horizon={horizon}, knots={knots}, elites={elites}"
             )
+        if hold_after is not None and (hold_after < 1 or not 0.95 < hold_exit < hold_enter <= 1.0):
+            raise ValueError(f"need hold_after >= 1 and 0.95 < hold_exit < hold_enter <= 1 (0.95 = the env's success "
+                             f"alignment); got hold_after={hold_after}, hold_exit={hold_exit}, hold_enter={hold_enter}")
         if not 0.0 < action_filter <= 1.0:
             raise ValueError(f"action_filter is the low-pass weight of the new action, in (0, 1]; got {action_filter}")
         self.samples, self.horizon, self.knots = samples, horizon, knots
         self.noise, self.elites, self.iterations = noise, elites, iterations
         self.smooth, self.action_filter = smooth, action_filter
+        self.hold_after, self.hold_enter, self.hold_exit = hold_after, hold_enter, hold_exit
         self.frame_skip = 5
         self.plan_substeps = plan_substeps
         self.plan_model = copy.deepcopy(model)
@@ -112,17 +130,24 @@ class PenMpcExpert(Controller):
         self.plan = np.zeros((self.knots, self.nu))
         self.prev_action = None
         self.last_cost = 0.0
+        self.success_streak = 0
+        self.held_action: np.ndarray | None = None
 
-    def _costs(self, qpos: np.ndarray) -> np.ndarray:
-        """Stage costs ``[N, H]`` from planning-model positions ``[N, H, nq]`` (one per env step)."""
+    def _pen_pose(self, qpos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(translation [..., 3], axis alignment with the goal [...], distance to the zone [...])`` from ``qpos``."""
         t = qpos[..., self.pen_qadr[:3]]
         a, b = qpos[..., self.pen_qadr[3]], qpos[..., self.pen_qadr[4]]
         axis = np.stack([np.sin(b), -np.sin(a) * np.cos(b), np.cos(a) * np.cos(b)], axis=-1)
-        align = axis @ self.goal_local
-        dist = np.linalg.norm(t, axis=-1)
-        z = 0.25 + (t @ self.r0.T)[..., 2]
-        cost = (1.0 - align) + 3.0 * dist + 3000.0 * np.maximum(dist - 0.02, 0.0) ** 2 + 20.0 * (z < 0.075)
-        return cost
+        return t, axis @ self.goal_local, np.linalg.norm(t, axis=-1)
+
+    def _dropped(self, t: np.ndarray) -> np.ndarray:
+        """Whether the pen (translation ``t [..., 3]`` from its rest pose) has fallen below the palm."""
+        return 0.25 + (t @ self.r0.T)[..., 2] < 0.075
+
+    def _costs(self, qpos: np.ndarray) -> np.ndarray:
+        """Stage costs ``[N, H]`` from planning-model positions ``[N, H, nq]`` (one per env step)."""
+        t, align, dist = self._pen_pose(qpos)
+        return (1.0 - align) + 3.0 * dist + 3000.0 * np.maximum(dist - 0.02, 0.0) ** 2 + 20.0 * self._dropped(t)
 
     def _evaluate(self, plans: np.ndarray) -> np.ndarray:
         """Total cost ``[N]`` of knot plans ``[N, K, nu]`` rolled out from the saved state."""
@@ -137,8 +162,33 @@ class PenMpcExpert(Controller):
         steps = np.diff(plans, axis=1)
         return cost + self.smooth * np.square(steps).sum(axis=(1, 2))
 
+    def _hold(self, qpos: np.ndarray) -> np.ndarray | None:
+        """The action to repeat (the pen held at the goal, or dropped), or None to plan (updates the hold state)."""
+        if self.prev_action is None:
+            return None
+        t, align, dist = self._pen_pose(qpos)
+        if self._dropped(t):
+            return self.prev_action  # out of the hand: no plan brings it back, so stop spending rollouts on it
+        if self.hold_after is None:
+            return None
+        if self.held_action is not None:
+            if align >= self.hold_exit and dist < 0.06:
+                return self.held_action
+            # Drifting towards the success border: plan again, warm-started from "keep holding".
+            self.plan = np.repeat(self.held_action[None], self.knots, axis=0)
+            self.held_action, self.success_streak = None, 0
+            return None
+        self.success_streak = self.success_streak + 1 if (align > 0.95 and dist < 0.075) else 0
+        if self.success_streak >= self.hold_after and align >= self.hold_enter:
+            self.held_action = self.prev_action
+            return self.held_action
+        return None
+
     def act(self, sim: Any) -> np.ndarray:
         m, d = sim.model, sim.data
+        held = self._hold(d.qpos)
+        if held is not None:
+            return held.astype(np.float32)
         mujoco.mj_getState(m, d, self.state, self.spec)
         self.warmstart = d.qacc_warmstart.copy()
         mean = self.plan
@@ -162,4 +212,5 @@ class PenMpcExpert(Controller):
         return action.astype(np.float32)
 
     def extras(self) -> dict[str, np.ndarray]:
-        return {"plan_cost": np.array([self.last_cost], dtype=np.float32)}
+        return {"plan_cost": np.array([self.last_cost], dtype=np.float32),
+                "holding": np.array([float(self.held_action is not None)], dtype=np.float32)}
