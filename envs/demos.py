@@ -334,7 +334,8 @@ def collect_demos(
 
     An episode is kept when its success flag stays on for at least ``min_success_steps`` consecutive steps
     (DP3 keeps episodes whose success held for several steps; a single-step success is often a fluke).
-    At most ``max_attempts`` episodes (default ``3 * num_episodes``) are tried; fewer successes raise
+    At most ``max_attempts`` episodes (default: the expert's ``attempts_per_demo`` x ``num_episodes``, 3x for
+    reliable experts) are tried; fewer successes raise
     ``RuntimeError`` saying how many succeeded. A cache folder with the same key is reused (after checking it);
     ``rebuild=True`` replaces it. Same arguments -> identical demos.
 
@@ -351,8 +352,7 @@ def collect_demos(
         raise ValueError(f"num_episodes must be >= 1, got {num_episodes}")
     if min_success_steps < 1:
         raise ValueError(f"min_success_steps must be >= 1, got {min_success_steps}")
-    max_attempts = 3 * num_episodes if max_attempts is None else int(max_attempts)
-    if max_attempts < num_episodes:
+    if max_attempts is not None and int(max_attempts) < num_episodes:
         raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes})")
     env_kwargs = dict(env_kwargs or {})
     if "seed" in env_kwargs:
@@ -403,7 +403,7 @@ def _cached_superset(task_dir: Path, config: dict) -> Path | None:
 
 
 def _collect_into(
-    tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int, progress: bool
+    tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int | None, progress: bool
 ) -> dict:
     from torchrl.collectors import Collector
     from torchrl.data import LazyMemmapStorage, ReplayBuffer
@@ -416,6 +416,8 @@ def _collect_into(
     try:
         max_steps = int(getattr(env, "max_episode_steps", None) or env.task.max_episode_steps)
         expert = make_expert(task, env)
+        if max_attempts is None:
+            max_attempts = num_episodes * int(getattr(expert.controller, "attempts_per_demo", 3))
         policy = _EpisodeSeedRecorder(expert)
         obs_keys = _obs_keys(env)
         extra_keys = [k for k in expert.out_keys if k != "action"]

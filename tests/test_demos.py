@@ -174,6 +174,18 @@ def test_not_enough_successes_raises_with_counts(tmp_path):
     assert not [p for p in (tmp_path / TASK.replace("/", "__")).iterdir()]  # nothing half-written
 
 
+def test_default_attempts_follow_the_experts_reliability(tmp_path, monkeypatch):
+    """Without max_attempts, collection tries ``attempts_per_demo`` episodes per demo (the pen's MPC asks for more)."""
+    from envs.experts.adroit import PenMpcExpert
+    from envs.experts.base import Controller
+
+    assert PenMpcExpert.attempts_per_demo > Controller.attempts_per_demo == 3
+    monkeypatch.setattr(Controller, "attempts_per_demo", 2)
+    with pytest.raises(RuntimeError, match="only 0 of 2 expert episodes succeeded"):
+        collect_demos(TASK, 1, seed=0, env_kwargs={**STATE_KWARGS, "max_episode_steps": 30}, cache_dir=tmp_path,
+                      progress=False)
+
+
 def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError, match="num_episodes"):
         collect_demos(TASK, 0, cache_dir=tmp_path)

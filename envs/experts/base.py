@@ -54,6 +54,9 @@ class Controller(abc.ABC):
 
     #: name -> per-step shape of extra float32 outputs written to ``("expert", name)``.
     extra_specs: ClassVar[dict[str, tuple[int, ...]]] = {}
+    #: Episodes ``envs.demos.collect_demos`` may try per demo wanted before it gives up (its ``max_attempts``
+    #: default): 3 suits experts that nearly always succeed; a less reliable one raises it.
+    attempts_per_demo: ClassVar[int] = 3
 
     @abc.abstractmethod
     def reset(self, sim: Any, seed: int) -> None:

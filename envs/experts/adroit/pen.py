@@ -58,6 +58,7 @@ class PenMpcExpert(Controller):
     """Sampling MPC for ``AdroitHandPen-v1``. Budget: ``samples`` rollouts of ``horizon`` env steps per step."""
 
     extra_specs = {"plan_cost": (1,), "holding": (1,)}
+    attempts_per_demo = 8  # ~35 % of episodes succeed: 10 demos need ~29 tries, 80 makes running short unlikely
 
     def __init__(
         self,
