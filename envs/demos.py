@@ -417,7 +417,7 @@ def _collect_into(
         max_steps = int(getattr(env, "max_episode_steps", None) or env.task.max_episode_steps)
         expert = make_expert(task, env)
         if max_attempts is None:
-            max_attempts = num_episodes * int(getattr(expert.controller, "attempts_per_demo", 3))
+            max_attempts = num_episodes * expert.controller.attempts_per_demo
         policy = _EpisodeSeedRecorder(expert)
         obs_keys = _obs_keys(env)
         extra_keys = [k for k in expert.out_keys if k != "action"]
