@@ -58,6 +58,9 @@ class DataConfig:
     """keep an expert episode only if success holds this many consecutive steps."""
     stop_after_success: bool = False
     """end stored episodes once success has held (MetaWorld's scripted policies sometimes undo a success)."""
+    max_attempts: int | None = field(default=None, metadata={"fingerprint": False})
+    """expert episodes tried before demo collection gives up; None = the expert's ``attempts_per_demo`` x
+    ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(s) for s in self.image_size)
@@ -69,6 +72,8 @@ class DataConfig:
             raise ValueError(f"data.image_size must be (H, W) with both >= 8, got {self.image_size}")
         if self.num_points < 1:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
+        if self.max_attempts is not None and self.max_attempts < self.num_demos:
+            raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
 
 
 @dataclass
@@ -158,6 +163,7 @@ def run_imitation(
     demos = collect_demos(
         cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
         min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
+        max_attempts=cfg.data.max_attempts,
     )
     timings["demos_s"] = time.perf_counter() - t0
 

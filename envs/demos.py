@@ -464,7 +464,8 @@ def _collect_into(
     if len(kept) < num_episodes:
         raise RuntimeError(
             f"{task}: only {len(kept)} of {tried} expert episodes succeeded (success held >= {min_steps} steps); "
-            f"needed {num_episodes}. Raise max_attempts, lower min_success_steps, or fix the expert."
+            f"needed {num_episodes}. Raise max_attempts (--data.max_attempts in the recipes), lower min_success_steps, "
+            "or fix the expert."
         )
     num_rows = len(buffer)
     del buffer

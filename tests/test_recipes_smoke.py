@@ -53,3 +53,23 @@ def test_unknown_config_key_is_a_clear_error(capsys):
     with pytest.raises(SystemExit):
         dp3_metaworld.main(["--train.learning_rate", "1e-3"])
     assert "learning_rate" in capsys.readouterr().err
+
+
+def test_data_max_attempts_reaches_demo_collection(tmp_path, monkeypatch):
+    """``--data.max_attempts`` (named by collect_demos' "Raise max_attempts" error) is passed on to it, and checked."""
+    import envs.demos
+    from agents.imitation import DataConfig
+    from recipes import dp3_metaworld
+
+    seen = {}
+
+    def fake_collect(*args, **kwargs):
+        seen.update(kwargs)
+        raise KeyboardInterrupt  # stop the recipe right here: only the wiring is under test
+
+    monkeypatch.setattr(envs.demos, "collect_demos", fake_collect)
+    with pytest.raises(KeyboardInterrupt):
+        dp3_metaworld.main(_tiny_args(tmp_path / "run", "reach-v3") + ["--data.max_attempts", "7"])
+    assert seen["max_attempts"] == 7
+    with pytest.raises(ValueError, match="max_attempts"):
+        DataConfig(num_demos=5, max_attempts=3)
