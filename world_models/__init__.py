@@ -1,21 +1,37 @@
 """Auxiliary world models for rl4d: Gaussians, the splatting renderer, the Gaussian regressor, the deformable MLP
-and DP4's dynamic Gaussian world model loss (see docs/world_models.md)."""
+and DP4's dynamic Gaussian world model loss (see docs/world_models.md).
 
-from world_models.deformation import DeformationMLP
-from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
-from world_models.gaussian_regressor import GaussianRegressor, PositionalEncoding
-from world_models.gaussian_renderer import HAS_GSPLAT, project_gaussians, render_gaussians
-from world_models.gaussians import Gaussians, covariance_from_scale_rotation, quaternion_to_rotation_matrix
+The names below load on first use (PEP 562): ``import world_models.gaussian_renderer`` needs only torch and
+tensordict, not TorchRL (which the loss module imports), so the renderer can be checked on a bare GPU machine.
+"""
 
-__all__ = [
-    "HAS_GSPLAT",
-    "DeformationMLP",
-    "DynamicGaussianWorldModelLoss",
-    "GaussianRegressor",
-    "Gaussians",
-    "PositionalEncoding",
-    "covariance_from_scale_rotation",
-    "project_gaussians",
-    "quaternion_to_rotation_matrix",
-    "render_gaussians",
-]
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "DeformationMLP": "world_models.deformation",
+    "DynamicGaussianWorldModelLoss": "world_models.dgwm_loss",
+    "GaussianRegressor": "world_models.gaussian_regressor",
+    "PositionalEncoding": "world_models.gaussian_regressor",
+    "HAS_GSPLAT": "world_models.gaussian_renderer",
+    "project_gaussians": "world_models.gaussian_renderer",
+    "render_gaussians": "world_models.gaussian_renderer",
+    "Gaussians": "world_models.gaussians",
+    "covariance_from_scale_rotation": "world_models.gaussians",
+    "quaternion_to_rotation_matrix": "world_models.gaussians",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'world_models' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
