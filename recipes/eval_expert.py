@@ -4,7 +4,8 @@
 
 Runs ``make_expert(task, env)`` through a TorchRL ``Collector`` on ``make_env(task, observations=("agent_pos",))``
 (state only, no rendering) with one episode per batch, and prints ``success: XX.X%`` (``success`` at the last of
-the episode's steps), the mean step of first success, and seconds per episode.
+the episode's steps), the mean step of first success, and seconds per episode; for a rehearsing expert
+(``envs/experts/rehearsal.py``, the pen) also which rehearsal each episode played back (0 = none kept, ran live).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def main(cfg: Config) -> float:
     collector = Collector(
         env, policy, frames_per_batch=steps, total_frames=steps * cfg.episodes, auto_register_policy_transforms=False
     )
-    finals, firsts, secs = [], [], []
+    finals, firsts, secs, rehearsals = [], [], [], []
     bar = tqdm(total=cfg.episodes, desc=cfg.task)
     t0 = time.perf_counter()
     for batch in collector:
@@ -48,6 +49,8 @@ def main(cfg: Config) -> float:
         finals.append(bool(success[-1]))
         if success.any():
             firsts.append(int(success.float().argmax()))
+        if ("expert", "rehearsal") in batch.keys(include_nested=True):
+            rehearsals.append(int(batch["expert", "rehearsal"].reshape(-1)[0]))
         secs.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         bar.update(1)
@@ -60,6 +63,9 @@ def main(cfg: Config) -> float:
     if firsts:
         print(f"mean steps to first success: {sum(firsts) / len(firsts):.1f} (episodes reaching success: {len(firsts)})")
     print(f"seconds per episode: {sum(secs) / len(secs):.2f}")
+    if rehearsals:
+        counts = {k: rehearsals.count(k) for k in sorted(set(rehearsals))}
+        print("rehearsal played back (0 = none kept, live): " + ", ".join(f"{k}: {n}" for k, n in counts.items()))
     return rate
 
 

@@ -38,7 +38,7 @@ def test_relocate_expert_succeeds_and_is_deterministic():
 
 
 def _pen_small(task, env):
-    return ExpertPolicy(pen_expert_factory(samples=8, horizon=6, knots=3, iterations=1)(task, env), env)
+    return ExpertPolicy(pen_expert_factory(rehearsals=0, samples=8, horizon=6, knots=3, iterations=1)(task, env), env)
 
 
 def test_pen_expert_is_deterministic_given_seed():
@@ -72,7 +72,8 @@ def test_pen_expert_reorients_pen_with_reduced_budget():
     success is low and seed-dependent (2/20 on recipes/eval_expert.py seeds 1000/1010), so no seed is a reliable
     success check: success is measured by recipes/eval_expert.py, not here."""
     env = make_env("adroit/pen", observations=("agent_pos",), seed=1000)
-    policy = ExpertPolicy(pen_expert_factory(samples=12, horizon=12, knots=3, iterations=1)("adroit/pen", env), env)
+    planner = pen_expert_factory(rehearsals=0, samples=12, horizon=12, knots=3, iterations=1)("adroit/pen", env)
+    policy = ExpertPolicy(planner, env)
     data = get_sim(env).data
     td = env.reset()
     start = _pen_alignment(data)

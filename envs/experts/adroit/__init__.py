@@ -5,10 +5,11 @@
 | ``adroit/relocate`` | :class:`RelocateExpert` | IK grasp over 8 arm joints, lift, carry with the measured grip offset |
 | ``adroit/hammer`` | :class:`HammerExpert` | fixed joint-space grasp (stiff fingers), lift, IK-aimed strike |
 | ``adroit/door`` | :class:`DoorExpert` | IK hook grasp, latch turn, pull, round the free edge, push from behind |
-| ``adroit/pen`` | :class:`PenMpcExpert` | sampling MPC (spline plans, ``mujoco.rollout`` on a model copy) |
+| ``adroit/pen`` | :class:`PenMpcExpert` in a :class:`Rehearsal` | sampling MPC (spline plans, ``mujoco.rollout`` on a model copy); up to 3 private rehearsals of the episode, the first that succeeds is played back |
 
 Factories take ``(task_name, env)`` with ``env`` from ``envs.make_env`` and read the model from its simulator
-handle. ``pen_expert_factory(**planner)`` makes a pen factory with a custom planner budget (tests use it).
+handle. ``pen_expert_factory(rehearsals=3, **planner)`` makes a pen factory with a custom planner budget (tests use
+it; ``rehearsals=0`` gives the bare planner).
 """
 
 from __future__ import annotations
@@ -21,12 +22,16 @@ from envs.experts.adroit.hammer import HammerExpert
 from envs.experts.adroit.pen import PenMpcExpert
 from envs.experts.adroit.relocate import RelocateExpert
 from envs.experts.base import Controller, get_sim, register_expert
+from envs.experts.rehearsal import Rehearsal
 
-__all__ = ["EXPERT_VERSION", "DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "pen_expert_factory"]
+__all__ = ["EXPERT_VERSION", "DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "Rehearsal",
+           "pen_expert_factory"]
 
 #: Part of the demo cache key (``envs.demos``), per task: bump a task's entry when its controller changes what it does.
 EXPERT_VERSION = {"adroit/door": "adroit-1", "adroit/hammer": "adroit-1", "adroit/relocate": "adroit-1",
-                  "adroit/pen": "adroit-pen-2"}  # pen-2: holds the pen once it has been at the goal (hold_after)
+                  "adroit/pen": "adroit-pen-3"}
+# pen-2: 48 x 2 plans per step (was 24 x 1) and holds the pen once it has been at the goal (hold_after);
+# pen-3: rehearses each episode up to 3 times and plays back the first that succeeds (envs/experts/rehearsal.py).
 
 
 def _relocate(task_name: str, env: Any) -> Controller:
@@ -41,13 +46,18 @@ def _door(task_name: str, env: Any) -> Controller:
     return DoorExpert(get_sim(env).model)
 
 
-def _pen(task_name: str, env: Any, **planner: Any) -> Controller:
-    return PenMpcExpert(get_sim(env).model, **planner)
+def _pen(task_name: str, env: Any, rehearsals: int = 3, **planner: Any) -> Controller:
+    planner_ = PenMpcExpert(get_sim(env).model, **planner)
+    if rehearsals == 0:
+        return planner_
+    steps = int(getattr(env, "max_episode_steps", None) or env.task.max_episode_steps)
+    return Rehearsal(planner_, episode_steps=steps, attempts=rehearsals)
 
 
-def pen_expert_factory(**planner: Any):
-    """A ``(task_name, env) -> PenMpcExpert`` factory with planner settings (``samples=``, ``horizon=``, ...)."""
-    return functools.partial(_pen, **planner)
+def pen_expert_factory(rehearsals: int = 3, **planner: Any):
+    """A pen factory ``(task_name, env) -> Controller`` with ``rehearsals`` (0 = the bare :class:`PenMpcExpert`)
+    and planner settings (``samples=``, ``horizon=``, ...)."""
+    return functools.partial(_pen, rehearsals=rehearsals, **planner)
 
 
 register_expert("adroit/relocate", _relocate)
