@@ -33,6 +33,11 @@ Cost per rollout step (weighted 1 -> 3 over the horizon): ``(1 - axis alignment)
 Pen pose comes straight from its six joints: the zone is the pen body's rest position, so ``d = |translation|``,
 and its axis is ``R0 Rx(a) Ry(b) e_z``.
 
+The registered ``adroit/pen`` expert is this planner inside :class:`envs.experts.rehearsal.Rehearsal`: which
+episodes the planner wins depends on its random draws as much as on the goal, so it plays each episode privately
+up to 3 times (exactly: the env's own step on the live simulator, state restored after) and plays back the first
+that ends at the goal, or runs live with a fresh seed if none does.
+
 Deterministic given the seed passed to :meth:`PenMpcExpert.reset` (numpy ``Generator``; each rollout is
 independent, so threading does not change results). Tried without gain (seeds 2000-2005, exact model): a "hold"
 cost on the pen's angular and linear velocity once aligned (0/6), a bonus for in-success states (1/6); the angle
