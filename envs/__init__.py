@@ -24,7 +24,7 @@ _EXPORTS = {
     "list_tasks": "envs.tasks",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = ["CameraSpec", "TaskSpec", "get_sim", "get_task", "list_tasks", "make_env"]
 
 
 def __getattr__(name: str):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from envs import get_sim, make_env
 from envs.experts import ExpertPolicy
@@ -109,3 +110,21 @@ def test_rehearsed_pen_expert_succeeds_on_a_fixed_seed_with_a_reduced_budget():
     assert controller.attempt >= 1, "no rehearsal succeeded"
     assert success[-1] and sum(success) >= 5
     env.close()
+
+
+@pytest.mark.slow
+def test_rehearsed_pen_demos_end_at_the_goal_and_replay_to_the_same_states(tmp_path, monkeypatch):
+    """Demo collection through a Collector with the rehearsing expert (reduced budget): the kept episode succeeds
+    at its last step, and replaying its actions from its seed gives the same robot states."""
+    from envs.demos import collect_demos
+    from envs.experts import base
+
+    base._load_builtin_experts()  # so the built-in registration cannot replace the reduced budget below
+    monkeypatch.setitem(base._REGISTRY, "adroit/pen", pen_expert_factory(samples=12, horizon=12, knots=3,
+                                                                         iterations=1))
+    ds = collect_demos("adroit/pen", 1, seed=1000, env_kwargs={"observations": ("agent_pos",), "max_episode_steps": 80},
+                       cache_dir=tmp_path, progress=False)
+    episode = ds.episode(0)
+    assert bool(episode["success"][-1])
+    rows = ds.replay(0)
+    assert torch.equal(rows["agent_pos"], episode["agent_pos"].as_subclass(torch.Tensor))

@@ -22,7 +22,18 @@ _EXPORTS = {
     "quaternion_to_rotation_matrix": "world_models.gaussians",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "HAS_GSPLAT",
+    "DeformationMLP",
+    "DynamicGaussianWorldModelLoss",
+    "GaussianRegressor",
+    "Gaussians",
+    "PositionalEncoding",
+    "covariance_from_scale_rotation",
+    "project_gaussians",
+    "quaternion_to_rotation_matrix",
+    "render_gaussians",
+]
 
 
 def __getattr__(name: str):

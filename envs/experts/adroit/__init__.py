@@ -24,8 +24,15 @@ from envs.experts.adroit.relocate import RelocateExpert
 from envs.experts.base import Controller, get_sim, register_expert
 from envs.experts.rehearsal import Rehearsal
 
-__all__ = ["EXPERT_VERSION", "DoorExpert", "HammerExpert", "RelocateExpert", "PenMpcExpert", "Rehearsal",
-           "pen_expert_factory"]
+__all__ = [
+    "EXPERT_VERSION",
+    "DoorExpert",
+    "HammerExpert",
+    "PenMpcExpert",
+    "Rehearsal",
+    "RelocateExpert",
+    "pen_expert_factory",
+]
 
 #: Part of the demo cache key (``envs.demos``), per task: bump a task's entry when its controller changes what it does.
 EXPERT_VERSION = {"adroit/door": "adroit-1", "adroit/hammer": "adroit-1", "adroit/relocate": "adroit-1",
