@@ -67,10 +67,9 @@ def _pen_alignment(data) -> float:
 
 
 def test_pen_expert_reorients_pen_with_reduced_budget():
-    """With a reduced budget (12 samples x 12 steps) the planner turns the pen from alignment -0.44 to ~0.9 within
-    40 steps (seed 1000) and keeps it in the hand. A full default-budget episode takes ~20-40 s of CPU and final-step
-    success is low and seed-dependent (2/20 on recipes/eval_expert.py seeds 1000/1010), so no seed is a reliable
-    success check: success is measured by recipes/eval_expert.py, not here."""
+    """With a reduced budget (12 samples x 12 steps) the bare planner turns the pen from alignment -0.44 to ~0.9
+    within 40 steps (seed 1000) and keeps it in the hand. Success at the last step, with rehearsal, is tested in
+    tests/test_rehearsal.py on a fixed seed; the default budget's rate is measured by recipes/eval_expert.py."""
     env = make_env("adroit/pen", observations=("agent_pos",), seed=1000)
     planner = pen_expert_factory(rehearsals=0, samples=12, horizon=12, knots=3, iterations=1)("adroit/pen", env)
     policy = ExpertPolicy(planner, env)
