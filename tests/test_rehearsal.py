@@ -52,6 +52,21 @@ def test_playback_reproduces_the_kept_rehearsal_exactly():
     env.close()
 
 
+def test_querying_the_same_state_twice_does_not_advance_playback():
+    """TorchRL's Collector runs the policy once on the reset state while it sets up; playback must not skip ahead."""
+    env = _env()
+    controller = _rehearsal(env)
+    policy = ExpertPolicy(controller, env)
+    td = env.reset()
+    first = policy(td.clone())["action"].clone()
+    again = policy(td)
+    assert float(again["expert", "rehearsal"]) == 1.0
+    assert torch.equal(again["action"], first)
+    td = env.step(again)["next"]
+    assert float(policy(td)["expert", "rehearsal"]) == 1.0  # still on the rehearsal at the next step
+    env.close()
+
+
 def test_without_a_kept_rehearsal_the_planner_runs_live_and_deterministically():
     runs = []
     for _ in range(2):

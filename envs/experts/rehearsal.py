@@ -81,11 +81,12 @@ class Rehearsal(Controller):
 
     def act(self, sim: Any) -> np.ndarray:
         if self.playback is not None:
-            if self.step_index < len(self.playback):
-                qpos, extras, action = self.playback[self.step_index]
-                if np.array_equal(qpos, sim.data.qpos):
-                    self.step_index += 1
-                    self._extras = extras
+            # The next rehearsed state, or the last one again: a caller may query the same state twice (TorchRL's
+            # Collector runs the policy once on the reset state while it sets up), which must not advance playback.
+            for index in (self.step_index, self.step_index - 1):
+                if 0 <= index < len(self.playback) and np.array_equal(self.playback[index][0], sim.data.qpos):
+                    _, self._extras, action = self.playback[index]
+                    self.step_index = index + 1
                     return action
             # Diverged from the rehearsal (or ran past it): continue live from here.
             self.playback, self.attempt = None, 0
