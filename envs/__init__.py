@@ -10,10 +10,11 @@ numpy camera maths, which the renderer needs) does not import MuJoCo, the simula
 
 from __future__ import annotations
 
-import importlib
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
+
+from envs.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "CameraSpec": "envs.cameras",
@@ -27,13 +28,4 @@ _EXPORTS = {
 __all__ = ["CameraSpec", "TaskSpec", "get_sim", "get_task", "list_tasks", "make_env"]
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'envs' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)

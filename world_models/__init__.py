@@ -7,7 +7,7 @@ tensordict, not TorchRL (which the loss module imports), so the renderer can be 
 
 from __future__ import annotations
 
-import importlib
+from envs.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "DeformationMLP": "world_models.deformation",
@@ -36,13 +36,4 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(_EXPORTS[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'world_models' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
