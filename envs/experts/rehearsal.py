@@ -9,9 +9,11 @@ in success (at most ``attempts`` rehearsals). The real episode then plays that r
 succeeds, the real episode runs the inner controller live with one more seed: one more independent try, free.
 
 Playback checks the simulator against the rehearsal every step and hands over to the live controller (reset with
-the playback's seed, so still deterministic) if they ever differ; ``extras()["rehearsal"]`` says which attempt is
+the live try's seed, so still deterministic) if they ever differ; ``extras()["rehearsal"]`` says which attempt is
 playing (1..attempts) or 0 when the controller runs live. Like any expert this reads privileged state: it needs
-the simulator handle's ``gym_env`` (rl4d's MuJoCo tasks) and costs up to ``attempts`` episodes of planning.
+the simulator handle's ``gym_env`` (rl4d's MuJoCo tasks) and costs up to ``attempts`` episodes of planning. A
+caller may query the same state twice (TorchRL's Collector calls the policy once on the reset state while it
+sets up); that repeats the action without advancing playback.
 """
 
 from __future__ import annotations
