@@ -31,6 +31,7 @@ from agents.training import (
     RunLogger,
     StepSeededBatches,
     Trainer,
+    apply_num_threads,
     config_to_dict,
     resolve_device,
     seed_everything,
@@ -148,6 +149,7 @@ def run_imitation(
         build_agent: ``(cfg.model, {key: per-step shape}, action_dim) -> AgentParts``.
         data_keys: observation keys recorded in the demos (everything the agent or its world model reads).
     """
+    apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
     from envs import make_env
     from envs.demos import collect_demos
 

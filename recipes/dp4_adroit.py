@@ -17,8 +17,6 @@ from dataclasses import dataclass, field
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import torch
-
 from agents.dp4 import DATA_KEYS, DP4Config, dp4_agent_parts
 from agents.imitation import DataConfig, ImitationConfig, resolve_run, run_imitation
 from agents.training import EvalConfig, TrainConfig, parse_config
@@ -55,7 +53,6 @@ def paper() -> DP4AdroitConfig:
 
 
 def main(argv=None) -> dict:
-    torch.set_num_threads(1)
     cfg = parse_config(DP4AdroitConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
     cfg = resolve_run(cfg, suite="adroit")
     build_agent = functools.partial(dp4_agent_parts, task_box=get_task(cfg.task).workspace_box)

@@ -88,6 +88,7 @@ def test_bad_value_is_a_clear_error(capsys):
     (dict(device="cpu", amp="bf16"), "needs CUDA"),
     (dict(ema_min_decay=0.5, ema_max_decay=0.4), "ema_min_decay"),
     (dict(grad_clip=0.0), "grad_clip"),
+    (dict(num_threads=0), "num_threads must be >= 1 or None"),
 ])
 def test_impossible_train_combinations(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -121,11 +122,18 @@ def test_load_config_rejects_unknown_keys(tmp_path):
 def test_fingerprint_ignores_runtime_fields_only():
     base = ExperimentConfig()
     runtime = dataclasses.replace(base, run_dir="elsewhere", wandb=WandbConfig(mode="disabled"),
-                                  train=dataclasses.replace(base.train, log_every=7, resume=True, device="cpu"),
+                                  train=dataclasses.replace(base.train, log_every=7, resume=True, device="cpu",
+                                                            num_threads=None),
                                   eval=EvalConfig(episodes=2))
     assert config_fingerprint(runtime) == config_fingerprint(base)
     changed = dataclasses.replace(base, train=dataclasses.replace(base.train, lr=5e-4))
     assert config_fingerprint(changed) != config_fingerprint(base)
+
+
+def test_num_threads_flag_default_and_none():
+    assert parse_config(ExperimentConfig, PRESETS, []).train.num_threads == 1
+    assert parse_config(ExperimentConfig, PRESETS, ["--train.num_threads", "None"]).train.num_threads is None
+    assert parse_config(ExperimentConfig, PRESETS, ["--train.num_threads", "2"]).train.num_threads == 2
 
 
 def test_bare_resume_flag_is_shorthand():

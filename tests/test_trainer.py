@@ -33,6 +33,18 @@ def test_trainer_reduces_loss_and_logs_jsonl(tmp_path):
     assert recs[-1]["train/loss_x"] < 0.5 * recs[0]["train/loss_x"]
     assert "train/abs_err" in recs[0] and "train/lr" in recs[0] and "train/grad_norm" in recs[0]
     assert (tmp_path / "run" / "config.json").exists()
+    assert recs[0]["train/num_threads"] == 1 and "train/num_threads" not in recs[1]  # logged once per fit()
+
+
+def test_num_threads_applied_by_trainer_and_none_leaves_torch_alone(tmp_path):
+    from agents.training import apply_num_threads
+
+    try:
+        trainer = _trainer(tmp_path, name="t2", steps=2, warmup_steps=0, num_threads=2)
+        assert torch.get_num_threads() == 2 and trainer.num_threads == 2
+        assert apply_num_threads(small_train_config(num_threads=None)) == 2  # None: unchanged
+    finally:
+        torch.set_num_threads(1)
 
 
 def test_set_step_hook_and_warmup_cosine_lr(tmp_path):

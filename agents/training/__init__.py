@@ -25,7 +25,13 @@ from agents.training.config import (
 )
 from agents.training.ema import EMA
 from agents.training.logger import RunLogger
-from agents.training.trainer import NonFiniteLossError, Trainer, resolve_device, seed_everything
+from agents.training.trainer import (
+    NonFiniteLossError,
+    Trainer,
+    apply_num_threads,
+    resolve_device,
+    seed_everything,
+)
 
 __all__ = [
     "EMA",
@@ -39,6 +45,7 @@ __all__ = [
     "TrainConfig",
     "Trainer",
     "WandbConfig",
+    "apply_num_threads",
     "batch_generator",
     "capture_rng_state",
     "config_fingerprint",

@@ -93,6 +93,10 @@ class TrainConfig:
     """autocast dtype on CUDA (fp16 adds a GradScaler); always off on CPU."""
     seed: int = 0
     device: Literal["auto", "cpu", "cuda"] = _runtime("auto")
+    num_threads: int | None = _runtime(1)
+    """torch intra-op CPU threads, set once when the run starts (``agents.training.apply_num_threads``); None
+    leaves torch's default (one per core). 1 suits the small ops of these models on a few shared CPU cores
+    (CONVENTIONS.md); on a many-core GPU machine pass a larger number or None."""
     checkpoint_every: int = _runtime(1000)
     """steps between checkpoints (a final one is always written)."""
     keep_checkpoints: int = _runtime(3)
@@ -127,6 +131,8 @@ class TrainConfig:
         _check(self.ema_power > 0 and self.ema_inv_gamma > 0, "train.ema_power and train.ema_inv_gamma must be > 0")
         _check(not (self.device == "cpu" and self.amp != "none"),
                f"train.amp={self.amp!r} needs CUDA; with train.device='cpu' use train.amp='none'")
+        _check(self.num_threads is None or (isinstance(self.num_threads, int) and self.num_threads >= 1),
+               f"train.num_threads must be >= 1 or None (torch's default), got {self.num_threads!r}")
         for name in ("checkpoint_every", "keep_checkpoints", "log_every"):
             _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}")
         _check(self.eval_every >= 0, f"train.eval_every must be >= 0 (0 = only at the end), got {self.eval_every}")

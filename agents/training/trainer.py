@@ -37,7 +37,7 @@ from agents.training.config import TrainConfig, save_config
 from agents.training.ema import EMA
 from agents.training.logger import RunLogger
 
-__all__ = ["NonFiniteLossError", "Trainer", "resolve_device", "seed_everything"]
+__all__ = ["NonFiniteLossError", "Trainer", "apply_num_threads", "resolve_device", "seed_everything"]
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +51,14 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def apply_num_threads(cfg: TrainConfig) -> int:
+    """Set torch's intra-op CPU threads to ``cfg.num_threads`` (None leaves torch's default); returns the count in
+    effect. Idempotent: the runner calls it before collecting demos, the trainer again when it is built."""
+    if cfg.num_threads is not None and torch.get_num_threads() != cfg.num_threads:
+        torch.set_num_threads(cfg.num_threads)
+    return torch.get_num_threads()
 
 
 def resolve_device(name: str) -> torch.device:
@@ -102,6 +110,7 @@ class Trainer:
         self.amp = cfg.amp if self.device.type == "cuda" else "none"
         if cfg.amp != "none" and self.amp == "none":
             warnings.warn(f"train.amp={cfg.amp!r} ignored: training on CPU", stacklevel=2)
+        self.num_threads = apply_num_threads(cfg)
         seed_everything(cfg.seed)
 
         self.model = model.to(self.device)
@@ -136,6 +145,7 @@ class Trainer:
         self._iterator = None
         self._window: dict[str, list[torch.Tensor]] = {}
         self._window_start = (0, time.perf_counter())
+        self._log_run_facts = True  # the first log record of each fit() carries train/num_threads
         self.last_eval: dict[str, Any] = {}
         self.last_metrics: dict[str, float] = {}
 
@@ -166,6 +176,9 @@ class Trainer:
         if self.step >= self.total_steps:
             log.info("run already complete at step %d", self.step)
             return {"step": self.step, **self.last_metrics, **self.last_eval}
+        print(f"[rl4d] training {self.agent}: step {self.step} -> {self.total_steps} on {self.device.type}, "
+              f"{self.num_threads} torch thread(s)", flush=True)
+        self._log_run_facts = True
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not self.cfg.progress_bar,
                    desc=self.agent, dynamic_ncols=True)
         self._window_start = (self.step, time.perf_counter())
@@ -268,6 +281,9 @@ class Trainer:
         metrics["epoch"] = self.epoch
         if self.ema is not None:
             metrics["ema_decay"] = self.ema.decay()
+        if self._log_run_facts:
+            metrics["num_threads"] = self.num_threads
+            self._log_run_facts = False
         self.logger.log({f"train/{k}": v for k, v in metrics.items()}, step=self.step)
         self._window = {}
         self._window_start = (self.step, now)
