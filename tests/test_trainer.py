@@ -47,6 +47,30 @@ def test_num_threads_applied_by_trainer_and_none_leaves_torch_alone(tmp_path):
         torch.set_num_threads(1)
 
 
+def test_fused_adamw_matches_the_default_loop_to_float_tolerance(tmp_path):
+    from agents.training.trainer import make_adamw
+
+    trainer = _trainer(tmp_path, name="f", steps=2, warmup_steps=0)
+    assert trainer.optimizer.defaults["fused"] is True
+    torch.manual_seed(0)
+    shapes = [(64, 32), (32,), (8, 3, 5)]
+    start = [torch.randn(s) for s in shapes]
+    grads = [[torch.randn(s) * 10.0 ** -(i % 7) for s in shapes] for i in range(20)]
+    cfg = small_train_config(lr=1e-3, weight_decay=1e-6)
+    results = []
+    for fused in (True, False):
+        params = [torch.nn.Parameter(t.clone()) for t in start]
+        opt = make_adamw(params, cfg) if fused else torch.optim.AdamW(
+            params, lr=cfg.lr, betas=cfg.betas, eps=cfg.eps, weight_decay=cfg.weight_decay)
+        for gs in grads:
+            for p, g in zip(params, gs):
+                p.grad = g.clone()
+            opt.step()
+        results.append(params)
+    for a, b in zip(*results):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+
+
 def test_set_step_hook_and_warmup_cosine_lr(tmp_path):
     trainer = _trainer(tmp_path, steps=20, warmup_steps=5, lr=1e-2)
     lrs = []
