@@ -55,6 +55,26 @@ class PointCloudEncoder(nn.Module):
         pooled = self.projection(per_point.max(dim=-2).values)
         return per_point, pooled
 
+    _SEARCH_CHUNK_POINTS = 2048
+    """points per chunk of the no-grad winner search on CPU: the widest activation ([2048, 256] fp32, 2 MiB) stays
+    in cache instead of one [M * N, 256] tensor (134 MB at batch 128) streamed through memory once per op."""
+
+    @torch.no_grad()
+    def _winners(self, flat: torch.Tensor) -> torch.Tensor:
+        """``[M, N, C] -> [M, point_dim]``: index of the point holding each channel's max (the first on ties).
+
+        The same modules as ``point_mlp(flat).argmax(dim=-2)`` row for row (so the same indices), run over a few
+        clouds at a time on CPU with in-place ReLUs; one pass on CUDA, where larger kernels are faster."""
+        m, n = flat.shape[:2]
+        chunk = max(1, self._SEARCH_CHUNK_POINTS // n) if flat.device.type == "cpu" else m
+        out = torch.empty(m, self.point_dim, dtype=torch.long, device=flat.device)
+        for start in range(0, m, chunk):
+            h = flat[start:start + chunk]
+            for layer in self.point_mlp:
+                h = h.relu_() if isinstance(layer, nn.ReLU) else layer(h)  # relu_ only ever sees a fresh output
+            out[start:start + chunk] = h.max(dim=-2).indices
+        return out
+
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``[..., N, C] -> [..., out_dim]``."""
         needs_grad = torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
@@ -64,7 +84,7 @@ class PointCloudEncoder(nn.Module):
         lead, n = x.shape[:-2], x.shape[-2]
         flat = x.reshape(-1, n, x.shape[-1])  # [M, N, C]
         with torch.no_grad():
-            winners = self.point_mlp(flat).argmax(dim=-2)  # [M, point_dim]: the point holding each channel's max
+            winners = self._winners(flat)  # [M, point_dim]: the point holding each channel's max
             is_winner = torch.zeros(flat.shape[:2], dtype=torch.int8, device=x.device).scatter_(1, winners, 1)
             k = int(is_winner.sum(1).max())
             # winners first; the rest of the first k are ordinary points, which cannot change a max over all points

@@ -42,6 +42,48 @@ def test_sparse_backward_matches_dense():
         assert torch.allclose(ps.grad, pd.grad, atol=1e-4, rtol=1e-4), name
 
 
+def _one_pass_winners(enc, flat):  # the winner search before chunking: one no-grad pass over all points
+    with torch.no_grad():
+        return enc.point_mlp(flat).argmax(dim=-2)
+
+
+def test_chunked_winner_search_gives_the_same_losses_and_gradients(monkeypatch):
+    """The chunked, in-place no-grad search picks the very same winners as one pass over all points (ties
+    included), so the loss and every gradient are bitwise those of the one-pass version, and equal the dense path
+    (autograd through all points) to 1e-6 relative."""
+    torch.manual_seed(0)
+    enc = PointCloudEncoder(3, 64)
+    pts = torch.rand(5, 2, 512, 3)  # 10 clouds: chunks of 4, 4 and a partial 2
+    pts[1, 0, 100:140] = pts[1, 0, 200:240]  # duplicated points: ties go to the first one
+    pts[3, 1] = 0.5  # all points equal: every channel ties
+    flat = pts.reshape(-1, 512, 3)
+    assert enc._SEARCH_CHUNK_POINTS // 512 < flat.shape[0]
+    assert torch.equal(enc._winners(flat), _one_pass_winners(enc, flat))
+
+    weights = torch.randn(5, 2, 64)
+
+    def run(mode):
+        enc.zero_grad()
+        if mode == "dense":
+            enc.sparse_backward = False
+        with monkeypatch.context() as m:
+            if mode == "one_pass":
+                m.setattr(enc, "_winners", lambda f: _one_pass_winners(enc, f))
+            out = enc(pts)
+        enc.sparse_backward = True
+        loss = (out * weights).sum()
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in enc.parameters()]
+
+    (loss_new, grads_new), (loss_old, grads_old) = run("chunked"), run("one_pass")
+    loss_dense, grads_dense = run("dense")
+    assert torch.equal(loss_new, loss_old)
+    assert all(torch.equal(a, b) for a, b in zip(grads_new, grads_old))
+    torch.testing.assert_close(loss_new, loss_dense, rtol=1e-6, atol=1e-6)
+    for (name, _), a, b in zip(enc.named_parameters(), grads_new, grads_dense):  # sums over other point sets:
+        assert (a - b).abs().max() <= 1e-6 * b.abs().max(), name                 # equal to 1e-6 of the scale
+
+
 def test_state_encoder():
     enc = StateEncoder(24, (64, 64))
     assert enc(torch.randn(3, 2, 24)).shape == (3, 2, 64)
