@@ -3,13 +3,15 @@
 ``Evaluator(env_factory, cfg)(model, step)`` runs ``cfg.episodes`` episodes over ``cfg.n_envs`` env copies
 (``SerialEnv``, or ``ParallelEnv`` with ``cfg.parallel``; a single env when ``n_envs == 1``) in waves::
 
-    wave w:  env copies seeded from  cfg.seed + w * n_envs  ->  Collector rollout of max_steps frames per copy
+    wave w:  copy j seeded with  cfg.seed + w * n_envs + j  ->  Collector rollout of max_steps frames per copy
              (reset at the start of the wave)  ->  each copy's episode = its frames up to its first ``done``
 
-Per episode: ``success`` at its last step (``success_rate``), at any step (``success_rate_any``), return and
-length. The seeding depends only on (cfg.seed, n_envs, episodes), never on the policy, so every agent evaluated
-with the same EvalConfig meets the same initial states. One GIF of the first episode is saved per evaluation
-from ``pixels`` (``[H, W, 3]``, or ``[V, H, W, 3]`` tiled side by side) when the env provides them.
+so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Per episode:
+``success`` at its last step (``success_rate``), at any step (``success_rate_any``), return and length. The
+seeding depends only on (cfg.seed, episodes), never on the policy or the number of workers, so every agent
+evaluated with the same seed and episode count meets the same initial states. One GIF of the first episode is
+saved per evaluation from ``pixels`` (``[H, W, 3]``, or ``[V, H, W, 3]`` tiled side by side) when the env
+provides them.
 
 ``summarize_runs(run_dirs, out_dir, best_k)`` reads each run's ``evals.jsonl`` (written by the trainer) and
 reports, per run and per (agent, task) across seeds, the final success rate and the mean of the best K
@@ -52,6 +54,23 @@ def make_shifted_env(env_factory: Callable[[], EnvBase], azimuth_deg: float) -> 
                              "camera-shift evaluation needs an env built by envs.make_env")
     env.set_camera_shift(azimuth_deg=azimuth_deg)
     return env
+
+
+class _ConsecutiveSeeds(TransformedEnv):
+    """One env copy of a batched env whose ``set_seed(s)`` hands ``s + 1`` on to the next copy.
+
+    ``SerialEnv`` / ``ParallelEnv.set_seed(s)`` seed their copies in a chain, each with the seed the previous
+    copy's ``set_seed`` returns; TorchRL's default is a hash of it, which made copy j's episodes depend on
+    ``n_envs``. With this layer copy j gets ``s + j``: the seed a single env would get for the same episode."""
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        self.base_env.set_seed(seed, static_seed=True)
+        return seed if seed is None or static_seed else seed + 1
+
+
+def _consecutive_seeds_env(env_factory: Callable[[], EnvBase]) -> EnvBase:
+    """Module-level (picklable through ``functools.partial``) so ``ParallelEnv`` workers can build it."""
+    return _ConsecutiveSeeds(env_factory(), auto_unwrap=False)  # keep the factory's env whole, layer on top
 
 
 def _with_init_tracker(env: EnvBase) -> EnvBase:
@@ -100,8 +119,9 @@ class Evaluator:
                  policy_factory: Callable[[nn.Module], Any] | None = None,
                  device: str | torch.device | None = None) -> None:
         self.cfg = cfg
-        self.env_factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
-                            if cfg.camera_shift_deg else env_factory)
+        factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
+                   if cfg.camera_shift_deg else env_factory)
+        self.env_factory = functools.partial(_consecutive_seeds_env, factory)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.policy_factory = policy_factory
         self.device = torch.device(device) if device is not None else None
@@ -153,7 +173,7 @@ class Evaluator:
         try:
             iterator = iter(collector)
             for wave in range(waves):
-                wave_seed = cfg.seed + wave * n
+                wave_seed = cfg.seed + wave * n  # copy j: wave_seed + j (see _ConsecutiveSeeds)
                 collector.set_seed(wave_seed)
                 if hasattr(policy, "reset"):
                     policy.reset()
@@ -207,7 +227,7 @@ class Evaluator:
         success = traj.get(key)[: end + 1].reshape(-1)
         reward = traj.get(("next", "reward"))[: end + 1]
         return {
-            "wave": wave, "copy": copy, "wave_seed": wave_seed,
+            "wave": wave, "copy": copy, "wave_seed": wave_seed, "seed": wave_seed + copy,
             "success": bool(success[-1]), "success_any": bool(success.any()),
             "return": float(reward.sum()), "length": end + 1,
         }

@@ -72,6 +72,57 @@ def test_episodes_are_the_same_for_different_policies(tmp_path):
     assert starts[0][0] != starts[0][1]  # the two episodes differ from each other
 
 
+def test_episode_i_runs_from_seed_plus_i_whatever_n_envs():
+    """Episode i is reset from seed eval.seed + i with one env copy or two: the same initial states (simulator
+    episode seeds and first frames) and hence results that do not depend on the worker count."""
+    import numpy as np
+
+    seen = {}
+    for n_envs in (1, 2):
+        cfg = EvalConfig(episodes=4, n_envs=n_envs, max_steps=2, save_video=False, seed=123)
+        with Evaluator(_factory(), cfg) as ev:
+            starts = []
+            orig = ev._episode_record
+
+            def record(traj, end, wave, copy, seed, _orig=orig, _starts=starts, _ev=ev):
+                sim = get_sim(_ev.env.base_env._envs[copy])  # no copy finished its episode: still its first
+                _starts.append((sim.episode_seed, traj.get("pixels")[0].clone()))
+                return _orig(traj, end, wave, copy, seed)
+
+            ev._episode_record = record
+            res = ev(_policy(0.0))
+        assert [e["seed"] for e in res["per_episode"]] == [123, 124, 125, 126]
+        seen[n_envs] = starts
+    # the single env's episode i draws its simulator seed from a generator seeded with eval.seed + i
+    expected = [int(np.random.default_rng(123 + i).integers(0, 2**31 - 1)) for i in range(4)]
+    assert [s for s, _ in seen[1]] == expected == [s for s, _ in seen[2]]
+    for (_, a), (_, b) in zip(seen[1], seen[2]):
+        assert torch.equal(a, b)
+    assert not torch.equal(seen[1][0][1], seen[1][1][1])  # the first frames show the episodes' different goals
+
+
+@pytest.mark.slow
+def test_parallel_workers_see_the_single_envs_episodes():
+    """The same with spawned ParallelEnv workers (whose simulators are out of reach): equal first frames."""
+    firsts = {}
+    for parallel in (False, True):
+        cfg = EvalConfig(episodes=2, n_envs=1 if not parallel else 2, parallel=parallel, max_steps=2,
+                         save_video=False, seed=7)
+        with Evaluator(_factory(), cfg) as ev:
+            frames = []
+            orig = ev._episode_record
+
+            def record(traj, end, wave, copy, seed, _orig=orig, _frames=frames):
+                _frames.append(traj.get("pixels")[0].clone())
+                return _orig(traj, end, wave, copy, seed)
+
+            ev._episode_record = record
+            ev(_policy(0.0))
+        firsts[parallel] = frames
+    assert all(torch.equal(a, b) for a, b in zip(firsts[False], firsts[True]))
+    assert not torch.equal(*firsts[False])  # and the two episodes start differently
+
+
 def test_camera_shift_changes_the_video(tmp_path):
     base = evaluate_policy(_policy(0.0), _factory(), EvalConfig(episodes=1, max_steps=2), out_dir=tmp_path / "a")
     shifted = evaluate_policy(_policy(0.0), _factory(), EvalConfig(episodes=1, max_steps=2, camera_shift_deg=30.0),

@@ -160,8 +160,8 @@ class WandbConfig:
 class EvalConfig:
     """Closed-loop evaluation with a TorchRL ``Collector`` over ``n_envs`` env copies.
 
-    Episodes run in waves of ``n_envs``; wave w seeds its envs from ``seed + w * n_envs`` so every agent evaluated
-    with the same (seed, n_envs, episodes) sees the same initial states.
+    Episodes run in waves of ``n_envs``; episode i always runs from seed ``seed + i`` (whatever ``n_envs`` and
+    ``parallel``), so every agent evaluated with the same (seed, episodes) sees the same initial states.
     """
 
     episodes: int = _runtime(20)
