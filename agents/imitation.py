@@ -59,6 +59,9 @@ class DataConfig:
     """keep an expert episode only if success holds this many consecutive steps."""
     stop_after_success: bool = False
     """end stored episodes once success has held (MetaWorld's scripted policies sometimes undo a success)."""
+    action_noise: float = 0.0
+    """std of Gaussian noise added to the expert's executed actions while collecting (DART): the demos then show
+    the expert correcting from perturbed states; the stored labels stay the expert's clean actions."""
     max_attempts: int | None = field(default=None, metadata={"fingerprint": False})
     """expert episodes tried before demo collection gives up; None = the expert's ``attempts_per_demo`` x
     ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
@@ -73,6 +76,8 @@ class DataConfig:
             raise ValueError(f"data.image_size must be (H, W) with both >= 8, got {self.image_size}")
         if self.num_points < 1:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
+        if not self.action_noise >= 0:
+            raise ValueError(f"data.action_noise must be >= 0, got {self.action_noise}")
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
             raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
 
@@ -165,7 +170,7 @@ def run_imitation(
     demos = collect_demos(
         cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
         min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
-        max_attempts=cfg.data.max_attempts,
+        max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise,
     )
     timings["demos_s"] = time.perf_counter() - t0
 

@@ -66,6 +66,7 @@ __all__ = [
 ]
 
 FORMAT_VERSION = 1
+EXECUTED_ACTION = ("expert", "executed_action")  # present when demos were collected with execution noise
 DEFAULT_CACHE = "~/.cache/rl4d/demos"
 
 
@@ -119,10 +120,14 @@ def demo_config(
     min_success_steps: int,
     version: str,
     stop_after_success: bool = False,
+    action_noise: float = 0.0,
 ) -> dict:
-    """Everything that changes the collected data (hashed into the cache key)."""
+    """Everything that changes the collected data (hashed into the cache key; ``action_noise`` only when on, so
+    the keys of noise-free collections stay what they were)."""
+    noise = {"action_noise": float(action_noise)} if action_noise else {}
     return _canonical(
         {
+            **noise,
             "task": task,
             "num_episodes": int(num_episodes),
             "seed": int(seed),
@@ -231,8 +236,11 @@ class DemoDataset:
         return self.data[first : first + self.episode_lengths[index] + 1]
 
     def actions(self, index: int) -> torch.Tensor:
-        """The executed actions of episode ``index``: ``[L, A]``."""
-        return self.episode(index).get("action")[:-1].as_subclass(torch.Tensor).clone()
+        """The executed actions of episode ``index``: ``[L, A]`` (with execution noise these differ from the
+        ``action`` labels)."""
+        rows = self.episode(index)
+        key = EXECUTED_ACTION if EXECUTED_ACTION in rows.keys(include_nested=True) else "action"
+        return rows.get(key)[:-1].as_subclass(torch.Tensor).clone()
 
     def to_memory(self, device: torch.device | str = "cpu") -> TensorDict:
         """The whole table copied into (device) memory."""
@@ -296,6 +304,16 @@ def _episode_rows(traj: TensorDictBase, obs_keys: list, extra_keys: list, episod
     return rows
 
 
+def _labelled_clean(rows: TensorDict) -> TensorDict:
+    """Noisy collections: ``action`` <- the expert's clean action, the executed one kept for replay."""
+    clean = ("expert", "clean_action")
+    if clean in rows.keys(include_nested=True):
+        rows.set(EXECUTED_ACTION, rows.get("action"))
+        rows.set("action", rows.get(clean))
+        rows.del_(clean)
+    return rows
+
+
 def _iter_episodes(collector):
     """Complete trajectories from a collector stream, in order (pieces split across batches are joined)."""
     pending: list[TensorDictBase] = []
@@ -329,6 +347,7 @@ def collect_demos(
     rebuild: bool = False,
     progress: bool = True,
     stop_after_success: bool = False,
+    action_noise: float = 0.0,
 ) -> DemoDataset:
     """Expert demonstrations for ``task``: ``num_episodes`` successful episodes, cached on disk.
 
@@ -343,6 +362,10 @@ def collect_demos(
     ``min_success_steps`` steps (the rest of the env episode is dropped): several MetaWorld scripted policies
     succeed and then undo it before the episode's end (see docs/data.md), which is poor imitation data.
 
+    With ``action_noise > 0`` the env executes the expert's action plus Gaussian noise of that std (DART, see
+    ``envs.experts.ExpertPolicy``): ``action`` holds the expert's clean action (the label a policy learns) and
+    ``("expert", "executed_action")`` what the env executed (what :meth:`DemoDataset.replay` plays).
+
     Args:
         task: task name (``"metaworld/button-press-v3"``, ``"adroit/door"``, ...).
         env_kwargs: passed to ``envs.make_env`` (cameras, image_size, num_points, observations, ...).
@@ -354,11 +377,14 @@ def collect_demos(
         raise ValueError(f"min_success_steps must be >= 1, got {min_success_steps}")
     if max_attempts is not None and int(max_attempts) < num_episodes:
         raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes})")
+    if not action_noise >= 0:
+        raise ValueError(f"action_noise must be >= 0, got {action_noise}")
     env_kwargs = dict(env_kwargs or {})
     if "seed" in env_kwargs:
         raise ValueError("pass the seed as collect_demos(seed=...), not inside env_kwargs")
     config = demo_config(
-        task, num_episodes, seed, env_kwargs, min_success_steps, expert_version(task), stop_after_success
+        task, num_episodes, seed, env_kwargs, min_success_steps, expert_version(task), stop_after_success,
+        action_noise,
     )
     key = demo_cache_key(config)
     task_dir = demo_cache_dir(cache_dir) / task.replace("/", "__")
@@ -415,7 +441,7 @@ def _collect_into(
     env = _make_env(task, config["seed"], env_kwargs)
     try:
         max_steps = int(getattr(env, "max_episode_steps", None) or env.task.max_episode_steps)
-        expert = make_expert(task, env)
+        expert = make_expert(task, env, action_noise=config.get("action_noise", 0.0))
         if max_attempts is None:
             max_attempts = num_episodes * expert.controller.attempts_per_demo
         policy = _EpisodeSeedRecorder(expert)
@@ -437,7 +463,7 @@ def _collect_into(
                     if config["stop_after_success"]:
                         traj, success = traj[: held_at + 1], success[: held_at + 1]
                     run = longest_success_run(success)
-                    rows = _episode_rows(traj, obs_keys, extra_keys, episode=len(kept))
+                    rows = _labelled_clean(_episode_rows(traj, obs_keys, extra_keys, episode=len(kept)))
                     episode_seed = int(traj.get("episode_seed").reshape(-1)[0])
                     rows.set("episode_seed", torch.full((rows.shape[0],), episode_seed, dtype=torch.int64))
                     buffer.extend(rows)

@@ -247,3 +247,24 @@ def test_stop_after_success_ends_episodes_once_success_is_held(state_demos, tmp_
     assert torch.equal(ep["action"][:-1], full["action"][:L])
     assert torch.equal(ep["agent_pos"], full["agent_pos"][: L + 1])
     assert ds.path.name != state_demos.path.name
+
+
+def test_execution_noise_labels_clean_actions_and_replays_exactly(state_demos, tmp_path):
+    """DART demos: the env executes noisy actions, ``action`` keeps the expert's clean label, replaying the
+    executed actions reproduces the stored observations, and the noise is part of the cache key."""
+    noisy = collect_demos(TASK, 1, seed=0, env_kwargs=STATE_KWARGS, cache_dir=tmp_path, progress=False,
+                          action_noise=0.1, max_attempts=10)
+    ep = noisy.episode(0)
+    executed = ep.get(demos.EXECUTED_ACTION)[:-1]
+    gap = (executed - ep.get("action")[:-1]).abs()
+    assert 0.02 < float(gap.mean()) < 0.12  # noise of std 0.1, clipped to [-1, 1]
+    torch.testing.assert_close(noisy.actions(0), executed.as_subclass(torch.Tensor))
+    replayed = noisy.replay(0)
+    torch.testing.assert_close(replayed.get("agent_pos"), ep.get("agent_pos").as_subclass(torch.Tensor))
+    assert noisy.path != state_demos.path and noisy.metadata["config"]["action_noise"] == 0.1
+    assert "action_noise" not in state_demos.metadata["config"]  # noise-free keys are unchanged
+    again = collect_demos(TASK, 1, seed=0, env_kwargs=STATE_KWARGS, cache_dir=tmp_path / "again", progress=False,
+                          action_noise=0.1, max_attempts=10)
+    torch.testing.assert_close(again.episode(0).get("action"), ep.get("action"))  # seeded per episode
+    with pytest.raises(ValueError, match="action_noise"):
+        collect_demos(TASK, 1, cache_dir=tmp_path, action_noise=-0.1)

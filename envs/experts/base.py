@@ -70,6 +70,12 @@ class Controller(abc.ABC):
         """Per-step extra outputs of the last :meth:`act` call, matching ``extra_specs``."""
         return {}
 
+    def execution_noise_gain(self) -> float:
+        """Scale of the execution noise (``ExpertPolicy(action_noise=...)``) on the last :meth:`act`'s action:
+        1 by default; an expert returns 0 in moments where a perturbation can only spoil the episode (e.g. mid-blow)
+        rather than show a recovery."""
+        return 1.0
+
 
 ControllerFactory = Callable[[str, Any], Controller]
 _REGISTRY: dict[str, ControllerFactory] = {}
@@ -153,9 +159,15 @@ class ExpertPolicy(TensorDictModuleBase):
     extras. It reads nothing from ``td``: the state comes from the simulator. Works for batch-size-free
     tensordicts (a single env, ``batch_size=[]``) and for ``batch_size=[1]``; larger batches are rejected, since
     one policy drives one simulator.
+
+    ``action_noise`` (std, in normalised action units) makes the env execute ``clip(a + noise)`` while the clean
+    action ``a`` is written to ``("expert", "clean_action")``: demonstrations with execution noise (DART, Laskey
+    et al. 2017) visit states off the expert's own path and record how the expert corrects from them, so a policy
+    trained on the clean labels learns to recover. The noise is seeded per episode (a rollout stays a
+    deterministic function of the env seed) and scaled by ``controller.execution_noise_gain()``.
     """
 
-    def __init__(self, controller: Controller, env: Any, action_dim: int | None = None):
+    def __init__(self, controller: Controller, env: Any, action_dim: int | None = None, action_noise: float = 0.0):
         super().__init__()
         if not isinstance(controller, Controller):
             raise TypeError(f"controller must be an envs.experts.Controller, got {type(controller).__name__}")
@@ -163,7 +175,12 @@ class ExpertPolicy(TensorDictModuleBase):
         # Not an nn.Module child: moving/saving the policy must not touch the env (and envs are nn.Modules).
         object.__setattr__(self, "env", env)
         self.in_keys = []
+        if not action_noise >= 0:
+            raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+        self.action_noise = float(action_noise)
         self.out_keys = ["action"] + [("expert", k) for k in controller.extra_specs]
+        if self.action_noise:
+            self.out_keys.append(("expert", "clean_action"))
         if action_dim is None:
             spec = getattr(env, "action_spec", None)
             action_dim = int(spec.shape[-1]) if spec is not None else None
@@ -179,7 +196,9 @@ class ExpertPolicy(TensorDictModuleBase):
         sim = self.sim
         index = int(sim.episode_index)
         if index != self._episode_index:
-            self.controller.reset(sim, episode_controller_seed(sim))
+            seed = episode_controller_seed(sim)
+            self.controller.reset(sim, seed)
+            self._noise_rng = np.random.default_rng([seed, 0xDA27])
             self._episode_index = index
         return sim
 
@@ -197,6 +216,11 @@ class ExpertPolicy(TensorDictModuleBase):
         if int(np.prod(batch, dtype=np.int64)) != 1:
             raise ValueError(f"ExpertPolicy drives one simulator; got a tensordict with batch_size {batch}")
         device = tensordict.device
+        if self.action_noise:
+            tensordict.set(("expert", "clean_action"), torch.as_tensor(action, device=device).reshape(*batch, -1))
+            scale = self.action_noise * float(self.controller.execution_noise_gain())
+            action = np.clip(action + scale * self._noise_rng.standard_normal(action.shape), -1.0, 1.0)
+            action = action.astype(np.float32)
         tensordict.set("action", torch.as_tensor(action, device=device).reshape(*batch, -1))
         extras = self.controller.extras()
         for name, shape in self.controller.extra_specs.items():
@@ -207,8 +231,9 @@ class ExpertPolicy(TensorDictModuleBase):
         return tensordict
 
 
-def make_expert(task_name: str, env: Any) -> ExpertPolicy:
-    """The expert policy for ``task_name`` driving ``env`` (an env from ``envs.make_env`` for that task)."""
+def make_expert(task_name: str, env: Any, action_noise: float = 0.0) -> ExpertPolicy:
+    """The expert policy for ``task_name`` driving ``env`` (an env from ``envs.make_env`` for that task), with
+    optional execution noise (see :class:`ExpertPolicy`)."""
     _load_builtin_experts()
     factory = _lookup(task_name)
     if factory is None:
@@ -216,4 +241,4 @@ def make_expert(task_name: str, env: Any) -> ExpertPolicy:
             f"no expert registered for task {task_name!r}; experts exist for: {', '.join(sorted(_REGISTRY)) or 'none'}"
         )
     controller = factory(task_name, env)
-    return ExpertPolicy(controller, env)
+    return ExpertPolicy(controller, env, action_noise=action_noise)
