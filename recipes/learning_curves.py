@@ -1,0 +1,133 @@
+"""Learning curves of finished (or running) runs: success against training step, with the training loss beside it.
+
+    python recipes/learning_curves.py runs/val/dp3_hammer*/ runs/val/dp4_hammer*/ --out docs/results/curves.png
+    python recipes/learning_curves.py runs/dp4/adroit_*/seed0 --loss train/loss_diffusion --label agent task
+
+One column per task; top row: final-step success (solid) and any-step success (dashed) of every evaluation in
+``evals.jsonl``, with a binomial 95 % interval (Wilson) around the final-step rate, so a reader sees how noisy one
+20-episode evaluation is; bottom row: the logged training loss (``metrics.jsonl``, a running mean). Lines are
+labelled by config keys (``--label``, default ``agent``) so curves of two agents, or of two settings of one agent,
+can be told apart. Prints the numbers it plotted as a Markdown table too.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from agents.evaluation import _dotted, _read_evals  # noqa: E402
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (a 95 % band for ``z=1.96``); ``(0, 1)`` when ``n`` is 0."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def read_run(run_dir: Path, loss_key: str, label_keys: list[str]) -> dict:
+    """Evaluations, the loss curve and a label of one run dir."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    evals = _read_evals(run_dir)
+    loss_steps, losses = [], []
+    metrics = run_dir / "metrics.jsonl"
+    if metrics.exists():
+        for line in metrics.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue  # a line torn by a kill
+            if loss_key in rec:
+                loss_steps.append(int(rec["step"]))
+                losses.append(float(rec[loss_key]))
+    label = " ".join(str(_dotted(cfg, k)) for k in label_keys)
+    return {"run_dir": str(run_dir), "task": cfg.get("task", "?"), "label": label, "evals": evals,
+            "loss_steps": loss_steps, "losses": losses}
+
+
+def running_mean(values: list[float], width: int = 5) -> list[float]:
+    out = []
+    for i in range(len(values)):
+        window = values[max(0, i - width + 1): i + 1]
+        out.append(sum(window) / len(window))
+    return out
+
+
+def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = sorted({r["task"] for r in runs})
+    labels = sorted({r["label"] for r in runs})
+    colour = {lab: f"C{i}" for i, lab in enumerate(labels)}
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6), dpi=120, squeeze=False,
+                             sharex="col", gridspec_kw={"height_ratios": [2, 1]})
+    for j, task in enumerate(tasks):
+        top, bottom = axes[0, j], axes[1, j]
+        for r in (r for r in runs if r["task"] == task):
+            steps = [e["step"] for e in r["evals"]]
+            final = [100 * e["success_rate"] for e in r["evals"]]
+            any_ = [100 * e.get("success_rate_any", float("nan")) for e in r["evals"]]
+            bands = [wilson(round(e["success_rate"] * e["episodes"]), e["episodes"]) for e in r["evals"]]
+            c = colour[r["label"]]
+            top.plot(steps, final, "-o", color=c, ms=3, label=f"{r['label']} final")
+            top.plot(steps, any_, "--", color=c, alpha=0.6, label=f"{r['label']} any step")
+            top.fill_between(steps, [100 * b[0] for b in bands], [100 * b[1] for b in bands], color=c, alpha=0.12)
+            if r["losses"]:
+                bottom.plot(r["loss_steps"], running_mean(r["losses"]), color=c, lw=1)
+        top.set_title(task)
+        top.set_ylim(-2, 102)
+        top.set_ylabel("success (%)")
+        top.grid(alpha=0.3)
+        bottom.set_yscale("log")
+        bottom.set_ylabel(loss_key.split("/")[-1])
+        bottom.set_xlabel("training step")
+        bottom.grid(alpha=0.3)
+    axes[0, 0].legend(frameon=False, fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def table(runs: list[dict]) -> str:
+    lines = ["| run | task | step | final (%) | 95 % interval | any (%) | episodes |", "|---|---|---|---|---|---|---|"]
+    for r in runs:
+        for e in r["evals"]:
+            lo, hi = wilson(round(e["success_rate"] * e["episodes"]), e["episodes"])
+            lines.append(f"| {r['label']} | {r['task']} | {e['step']} | {100 * e['success_rate']:.0f} | "
+                         f"{100 * lo:.0f}-{100 * hi:.0f} | {100 * e.get('success_rate_any', float('nan')):.0f} | "
+                         f"{e['episodes']} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> list[dict]:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run_dirs", nargs="+", help="run dirs with config.json and evals.jsonl")
+    ap.add_argument("--out", default=None, help="PNG to write (none: print the table only)")
+    ap.add_argument("--loss", default="train/loss_diffusion", help="metrics.jsonl key drawn in the bottom row")
+    ap.add_argument("--label", nargs="+", default=["agent"], help="config keys (dotted) naming each curve")
+    args = ap.parse_args(argv)
+    dirs = [Path(d) for d in args.run_dirs]
+    missing = [str(d) for d in dirs if not (d / "evals.jsonl").exists() or not (d / "config.json").exists()]
+    if missing:
+        raise SystemExit(f"error: no evals.jsonl / config.json in {missing} (not a run dir, or no evaluation yet)")
+    runs = [read_run(d, args.loss, args.label) for d in dirs]
+    print(table(runs))
+    if args.out:
+        print(f"[rl4d] curves: {plot(runs, Path(args.out), args.loss)}")
+    return runs
+
+
+if __name__ == "__main__":
+    main()
