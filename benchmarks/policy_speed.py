@@ -3,9 +3,10 @@
 Adroit-hammer shapes (512x3 cloud, 24-d state, 26-d action, horizon 4, 2 obs steps). Each figure is printed next
 to DP3's public implementation measured on this machine (platform-facts.md; not the same run) and as a same-run
 ratio against a reference: the same model in plain eager fp32 (``fast_short_conv=False``,
-``sparse_point_backward=False``) with a default (foreach) AdamW. Ours: ``fast_short_conv=True`` (padding-only conv
-taps dropped, short convs as matrix products, per-chunk kernel reuse and FiLM planning; same math),
-``sparse_point_backward=True`` (back-prop only through the max-pool winners; same gradients) and fused AdamW.
+``sparse_point_backward=False``) with torch's default AdamW (a per-tensor loop on CPU; ``foreach`` is no faster
+there). Ours: ``fast_short_conv=True`` (padding-only conv taps dropped, short convs as matrix products, per-chunk
+kernel reuse and FiLM planning; same math), ``sparse_point_backward=True`` (back-prop only through the max-pool
+winners, found by a chunked no-grad pass; same gradients) and fused AdamW, as the Trainer uses.
 Wall and process-CPU times are both printed: on a shared machine CPU time is the steadier one.
 A training step = DiffusionLoss forward + backward + AdamW step.
 
