@@ -70,12 +70,6 @@ class Controller(abc.ABC):
         """Per-step extra outputs of the last :meth:`act` call, matching ``extra_specs``."""
         return {}
 
-    def execution_noise_gain(self) -> float:
-        """Scale of the execution noise (``ExpertPolicy(action_noise=...)``) on the last :meth:`act`'s action:
-        1 by default; an expert returns 0 in moments where a perturbation can only spoil the episode (e.g. mid-blow)
-        rather than show a recovery."""
-        return 1.0
-
 
 ControllerFactory = Callable[[str, Any], Controller]
 _REGISTRY: dict[str, ControllerFactory] = {}
@@ -164,7 +158,7 @@ class ExpertPolicy(TensorDictModuleBase):
     action ``a`` is written to ``("expert", "clean_action")``: demonstrations with execution noise (DART, Laskey
     et al. 2017) visit states off the expert's own path and record how the expert corrects from them, so a policy
     trained on the clean labels learns to recover. The noise is seeded per episode (a rollout stays a
-    deterministic function of the env seed) and scaled by ``controller.execution_noise_gain()``.
+    deterministic function of the env seed).
     """
 
     def __init__(self, controller: Controller, env: Any, action_dim: int | None = None, action_noise: float = 0.0):
@@ -218,8 +212,8 @@ class ExpertPolicy(TensorDictModuleBase):
         device = tensordict.device
         if self.action_noise:
             tensordict.set(("expert", "clean_action"), torch.as_tensor(action, device=device).reshape(*batch, -1))
-            scale = self.action_noise * float(self.controller.execution_noise_gain())
-            action = np.clip(action + scale * self._noise_rng.standard_normal(action.shape), -1.0, 1.0)
+            noise = self.action_noise * self._noise_rng.standard_normal(action.shape)
+            action = np.clip(action + noise, -1.0, 1.0)
             action = action.astype(np.float32)
         tensordict.set("action", torch.as_tensor(action, device=device).reshape(*batch, -1))
         extras = self.controller.extras()
