@@ -6,7 +6,8 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
     from agents.losses.diffusion_loss import DiffusionLoss
     from agents.networks.conditional_unet1d import ConditionalUnet1D
     from agents.normalizer import MinMaxNormalizer
-    from encoders.observation import ObservationEncoder
+    from encoders.clock import ClockEncoder
+from encoders.observation import ObservationEncoder
     from encoders.point_cloud import PointCloudEncoder
     from encoders.state import StateEncoder
 
@@ -30,6 +31,7 @@ from agents.diffusion_policy import DiffusionPolicy
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
+from encoders.clock import ClockEncoder
 from encoders.observation import ObservationEncoder
 from encoders.point_cloud import PointCloudEncoder
 from encoders.state import StateEncoder
@@ -62,6 +64,7 @@ class DP3Config:
     fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
     sparse_point_backward: bool = True    # same gradients, back-prop only through max-pool winners (point_cloud)
     point_features_key: str | None = None  # e.g. "point_features" to expose per-point features (DP4)
+    clock_key: str | None = None          # e.g. "episode_progress": also condition on the episode clock
 
     def __post_init__(self):
         self.down_dims = tuple(self.down_dims)
@@ -97,12 +100,27 @@ def obs_shapes(obs_spec_or_shapes, keys, batch_dims: int = 0) -> dict[str, tuple
     return {k: _shape(obs_spec_or_shapes, k)[batch_dims:] for k in keys}
 
 
+def state_encoders(cfg, state_dim: int) -> dict:
+    """The low-dimensional encoders of DP3 and DP4: the state MLP under ``cfg.state_key`` and, when
+    ``cfg.clock_key`` is set, a :class:`ClockEncoder` of the episode clock under it (not normalised: it is in
+    [0, 1] already)."""
+    encoders = {cfg.state_key: StateEncoder(state_dim, cfg.state_hidden_dims)}
+    if cfg.clock_key is not None:
+        encoders[cfg.clock_key] = ClockEncoder()
+    return encoders
+
+
+def clock_keys(cfg) -> tuple[str, ...]:
+    """``(cfg.clock_key,)`` when the agent reads the episode clock, else ``()`` (for a recipe's demo keys)."""
+    return () if getattr(cfg, "clock_key", None) is None else (cfg.clock_key,)
+
+
 def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
                    batch_dims: int = 0) -> tuple[DiffusionPolicy, DiffusionLoss]:
     """Build a DP3 policy and its loss. ``obs_spec_or_shapes``: ``env.observation_spec`` or
     ``{"point_cloud": (N, 3 or 6), "agent_pos": (S,)}``; ``batch_dims``: env batch dims to drop from the spec.
     Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``."""
-    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key], batch_dims)
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
     channels = 6 if cfg.use_pc_color else 3
     if len(pc_shape) != 2 or pc_shape[1] < channels:
@@ -114,7 +132,7 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
         {
             cfg.point_cloud_key: PointCloudEncoder(channels, cfg.pc_out_dim, cfg.pc_hidden_dims,
                                                        cfg.sparse_point_backward),
-            cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims),
+            **state_encoders(cfg, state_shape[-1]),
         },
         shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
         point_features_key=cfg.point_features_key, point_features_from=cfg.point_cloud_key,

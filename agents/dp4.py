@@ -27,7 +27,7 @@ from typing import Literal
 import torch
 
 from agents.diffusion_policy import DiffusionPolicy
-from agents.dp3 import DP3Config, obs_shapes
+from agents.dp3 import DP3Config, clock_keys, obs_shapes, state_encoders
 from agents.imitation import AgentParts
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
@@ -35,7 +35,6 @@ from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import make_unet_diffusion_policy
 from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
 from encoders.point_cloud import PointCloudEncoder
-from encoders.state import StateEncoder
 from world_models.deformation import DeformationMLP
 from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
 from world_models.gaussian_regressor import GaussianRegressor
@@ -150,7 +149,7 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
         batch_dims: env batch dims to drop from a spec.
     Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``.
     """
-    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key], batch_dims)
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
     channels = 6 if cfg.use_pc_color else 3
     needs_rgb = cfg.voxel_use_rgb or cfg.world_model != "none"
@@ -165,7 +164,7 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
     glob = GlobalVoxelEncoder(box_min, box_max, cfg.voxel_resolution, cfg.voxel_use_rgb, cfg.voxel_width,
                               cfg.voxel_feature_dim, cfg.voxel_out_dim)
     encoder = DP4ObservationEncoder(
-        {cfg.point_cloud_key: local, cfg.state_key: StateEncoder(state_shape[-1], cfg.state_hidden_dims)},
+        {cfg.point_cloud_key: local, **state_encoders(cfg, state_shape[-1])},
         glob, shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
         point_cloud_key=cfg.point_cloud_key, global_all_frames=cfg.global_all_frames,
     )

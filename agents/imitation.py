@@ -152,9 +152,12 @@ def run_imitation(
     Args:
         cfg: the resolved config (saved with every checkpoint by the trainer).
         build_agent: ``(cfg.model, {key: per-step shape}, action_dim) -> AgentParts``.
-        data_keys: observation keys recorded in the demos (everything the agent or its world model reads).
+        data_keys: observation keys recorded in the demos (everything the agent or its world model reads);
+            the model's ``clock_key`` (DP3/DP4 with the episode clock on) is added to them.
     """
     apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
+    clock_key = getattr(cfg.model, "clock_key", None)
+    data_keys = tuple(dict.fromkeys([*data_keys, *([clock_key] if clock_key else [])]))
     from envs import make_env
     from envs.demos import collect_demos
 

@@ -18,7 +18,7 @@ from envs.mujoco_task_env import RENDER_KEYS, MujocoSim, MujocoTaskEnv
 from envs.tasks import get_task
 from envs.transforms import FusedPointCloud
 
-ALL_OBSERVATIONS = ("agent_pos", "pixels", "depth", "point_cloud", "intrinsics", "extrinsics")
+ALL_OBSERVATIONS = ("agent_pos", "episode_progress", "pixels", "depth", "point_cloud", "intrinsics", "extrinsics")
 
 
 def make_env(
@@ -41,7 +41,7 @@ def make_env(
         image_size: ``(H, W)``.
         num_points: FPS target N of the point cloud (fused over all cameras, cropped to the workspace box).
         point_cloud_rgb: ``[N, 6]`` xyz + rgb in [0, 1], else ``[N, 3]``.
-        observations: subset of ``agent_pos, pixels, depth, point_cloud, intrinsics, extrinsics``.
+        observations: subset of ``agent_pos, episode_progress, pixels, depth, point_cloud, intrinsics, extrinsics``.
         seed: episode-seed generator seed (same seed -> same initial states); ``None`` = random.
         device: device of the output tensors.
         max_episode_steps: truncation length (``None`` = the task's default, 200).

@@ -3,9 +3,9 @@
 ``MujocoTaskEnv`` is an ``EnvBase`` (batch size ``()``) that writes, per step (see docs/CONVENTIONS.md):
 ``agent_pos`` ``[S]``, ``pixels`` ``[H, W, 3]`` / ``[V, H, W, 3]`` uint8, ``depth`` ``[H, W]`` / ``[V, H, W]``
 float32 metres (0 = invalid), ``intrinsics`` ``[3, 3]`` / ``[V, 3, 3]``, ``extrinsics`` ``[4, 4]`` / ``[V, 4, 4]``
-(camera-to-world, OpenCV), ``success`` bool ``[1]``, ``reward`` ``[1]``, ``done``/``terminated``/``truncated``,
-and, when built with a ``FusedPointCloud``, ``point_cloud`` ``[N, C]`` (computed in the step itself: the fast path
-``make_env`` uses; values identical to the ``envs/transforms`` chain). Only the keys asked for are written.
+(camera-to-world, OpenCV), ``episode_progress`` ``[1]`` (steps taken / max_episode_steps), ``success`` bool
+``[1]``, ``reward`` ``[1]``, ``done``/``terminated``/``truncated``, and, when built with a ``FusedPointCloud``,
+``point_cloud`` ``[N, C]`` (computed in the step itself: the fast path ``make_env`` uses; values identical to the ``envs/transforms`` chain). Only the keys asked for are written.
 
 Suite specifics (how to reset, step, read proprioception and success) live in a ``MujocoSim`` subclass
 (``envs/adroit.py``, ``envs/metaworld.py``). Experts read privileged state through ``env.sim``
@@ -33,6 +33,8 @@ from envs.tasks import TaskSpec
 from envs.transforms.fused import FusedPointCloud
 
 RENDER_KEYS = ("pixels", "depth", "intrinsics", "extrinsics")
+PROGRESS_KEY = "episode_progress"
+"""``[1]`` float32, steps taken / ``max_episode_steps`` (0 at reset): the agent's own clock."""
 
 
 class MujocoSim:
@@ -79,7 +81,8 @@ class MujocoTaskEnv(EnvBase):
         sim: its simulator handle.
         cameras: one ``CameraSpec`` per view (V = len(cameras)).
         image_size: ``(H, W)``.
-        observations: which of ``agent_pos``, ``pixels``, ``depth``, ``intrinsics``, ``extrinsics`` to write
+        observations: which of ``agent_pos``, ``episode_progress``, ``pixels``, ``depth``, ``intrinsics``,
+            ``extrinsics`` to write
             (rendering is skipped when none of the image keys is asked for).
         seed: generator seed for episode seeds (``None`` = random).
         max_episode_steps: truncation length (``None`` = the task's default).
@@ -103,7 +106,7 @@ class MujocoTaskEnv(EnvBase):
         super().__init__(device=device, batch_size=torch.Size([]))
         if len(image_size) != 2 or min(image_size) <= 0:
             raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
-        valid = ("agent_pos",) + RENDER_KEYS + (("point_cloud",) if point_cloud is not None else ())
+        valid = ("agent_pos", PROGRESS_KEY) + RENDER_KEYS + (("point_cloud",) if point_cloud is not None else ())
         bad = [k for k in observations if k not in valid]
         if bad:
             raise ValueError(f"unknown observation keys {bad}; the base env writes {list(valid)}")
@@ -212,6 +215,8 @@ class MujocoTaskEnv(EnvBase):
         obs = {"success": Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)}
         if "agent_pos" in self.obs_keys:
             obs["agent_pos"] = Unbounded(shape=(task.agent_pos_dim,), dtype=torch.float32, device=self.device)
+        if PROGRESS_KEY in self.obs_keys:
+            obs[PROGRESS_KEY] = Bounded(0.0, 1.0, shape=(1,), dtype=torch.float32, device=self.device)
         if "pixels" in self.obs_keys:
             obs["pixels"] = Bounded(0, 255, shape=self._stack((h, w, 3)), dtype=torch.uint8, device=self.device)
         if "depth" in self.obs_keys:
@@ -235,6 +240,8 @@ class MujocoTaskEnv(EnvBase):
         out = {"success": torch.tensor([success], dtype=torch.bool)}
         if "agent_pos" in self.obs_keys:
             out["agent_pos"] = torch.from_numpy(np.asarray(self.sim.agent_pos(), dtype=np.float32))
+        if PROGRESS_KEY in self.obs_keys:
+            out[PROGRESS_KEY] = torch.tensor([self._step_count / self.max_episode_steps], dtype=torch.float32)
         if not self._renders:
             return out
         rgbs, depths, ks, poses = [], [], [], []

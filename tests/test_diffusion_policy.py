@@ -137,6 +137,19 @@ def test_dp_agent_builds_and_trains_one_step():
     assert policy.predict_action(td).shape == (2, 8, 3)
 
 
+def test_dp3_with_episode_clock_reads_it():
+    shapes = {**SHAPES, "episode_progress": (1,)}
+    policy, loss = make_dp3_agent(DP3Config.quick(down_dims=(16, 32, 64), clock_key="episode_progress"), shapes, 3)
+    assert "episode_progress" in policy.obs_encoder.obs_keys
+    batch = _batch()
+    batch["obs", "episode_progress"] = torch.rand(6, 2, 1)
+    policy.eval()
+    early = policy.obs_encoder(batch.clone())["condition"]
+    batch["obs", "episode_progress"] = batch["obs", "episode_progress"] + 0.3
+    assert not torch.allclose(early, policy.obs_encoder(batch.clone())["condition"])
+    assert torch.isfinite(loss(batch)["loss_diffusion"])
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="multiple of 4"):
         DP3Config.paper(horizon=6)

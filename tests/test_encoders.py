@@ -5,6 +5,7 @@ import torch
 from tensordict import TensorDict
 
 from agents.normalizer import MinMaxNormalizer
+from encoders.clock import ClockEncoder
 from encoders.image import ImageEncoder
 from encoders.observation import ObservationEncoder
 from encoders.point_cloud import PointCloudEncoder
@@ -89,6 +90,20 @@ def test_state_encoder():
     assert enc(torch.randn(3, 2, 24)).shape == (3, 2, 64)
     with pytest.raises(ValueError, match="state"):
         enc(torch.randn(3, 23))
+
+
+def test_clock_encoder_separates_nearby_steps():
+    enc = ClockEncoder(num_frequencies=6, out_dim=8)
+    out = enc(torch.tensor([[0.0], [0.5], [1.0]]))
+    assert out.shape == (3, 8) and not torch.allclose(out[0], out[1])
+
+    def feats(t):
+        return torch.cat([t, (t * enc.freqs).sin(), (t * enc.freqs).cos()], -1)
+
+    # steps 45 and 50 of 200 differ by 0.025 in t but by far more in the fastest Fourier features
+    assert (feats(torch.tensor([0.225])) - feats(torch.tensor([0.25]))).abs().max() > 0.5
+    with pytest.raises(ValueError, match="progress"):
+        enc(torch.rand(3, 2))
 
 
 def test_image_encoder_crop_train_random_eval_centre():

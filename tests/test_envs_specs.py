@@ -132,6 +132,13 @@ def test_observation_subsets_and_truncation():
     assert td.shape == (3,) and td["next", "truncated"][-1].item() and not td["next", "terminated"].any()
     assert env.base_env.renderer is None  # state-only: no rendering at all
     env.close()
+    env = make_env("metaworld/button-press-v3", observations=("agent_pos", "episode_progress"), max_episode_steps=4,
+                   seed=0)
+    td = env.rollout(10, break_when_any_done=True)
+    progress = torch.cat([td["episode_progress"], td["next", "episode_progress"][-1:]]).squeeze(-1)
+    assert torch.allclose(progress, torch.tensor([0.0, 0.25, 0.5, 0.75, 1.0]))  # the agent's clock, 0 at reset
+    check_env_specs(env)
+    env.close()
     env = make_env("adroit/pen", observations=("point_cloud",), point_cloud_rgb=False, num_points=N, image_size=HW)
     td = env.reset()
     assert td["point_cloud"].shape == (N, 3)
