@@ -59,9 +59,11 @@ class DataConfig:
     """keep an expert episode only if success holds this many consecutive steps."""
     stop_after_success: bool = False
     """end stored episodes once success has held (MetaWorld's scripted policies sometimes undo a success)."""
-    action_noise: float = 0.0
+    action_noise: float | None = None
     """std of Gaussian noise added to the expert's executed actions while collecting (DART): the demos then show
-    the expert correcting from perturbed states; the stored labels stay the expert's clean actions."""
+    the expert correcting from perturbed states; the stored labels stay the expert's clean actions. None = the
+    expert's recommended std (``envs.demos.default_action_noise``: 0.05 for Adroit hammer and door, else 0),
+    filled in by ``resolve_run`` so the saved config holds the number."""
     max_attempts: int | None = field(default=None, metadata={"fingerprint": False})
     """expert episodes tried before demo collection gives up; None = the expert's ``attempts_per_demo`` x
     ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
@@ -76,7 +78,7 @@ class DataConfig:
             raise ValueError(f"data.image_size must be (H, W) with both >= 8, got {self.image_size}")
         if self.num_points < 1:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
-        if not self.action_noise >= 0:
+        if self.action_noise is not None and not self.action_noise >= 0:
             raise ValueError(f"data.action_noise must be >= 0, got {self.action_noise}")
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
             raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
@@ -116,9 +118,19 @@ def qualify_task(task: str, suite: str) -> str:
     return task if "/" in task else f"{suite}/{task}"
 
 
+def with_default_action_noise(cfg: ImitationConfig) -> ImitationConfig:
+    """``cfg`` with ``data.action_noise=None`` replaced by the task expert's recommended DART std."""
+    if cfg.data.action_noise is not None:
+        return cfg
+    from envs.demos import default_action_noise
+
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, action_noise=default_action_noise(cfg.task)))
+
+
 def resolve_run(cfg: ImitationConfig, suite: str) -> ImitationConfig:
-    """Qualify a bare task name with ``suite`` and turn ``run_dir="auto"`` into ``runs/<agent>/<task>/seed<S>``."""
-    cfg = dataclasses.replace(cfg, task=qualify_task(cfg.task, suite))
+    """Qualify a bare task name with ``suite``, fill in the task's default demo noise (``data.action_noise=None``)
+    and turn ``run_dir="auto"`` into ``runs/<agent>/<task>/seed<S>``."""
+    cfg = with_default_action_noise(dataclasses.replace(cfg, task=qualify_task(cfg.task, suite)))
     if cfg.run_dir == "auto":
         task = cfg.task.replace("/", "_")
         cfg = dataclasses.replace(cfg, run_dir=f"runs/{cfg.agent}/{task}/seed{cfg.train.seed}")
@@ -156,6 +168,7 @@ def run_imitation(
             the model's ``clock_key`` (DP3/DP4 with the episode clock on) is added to them.
     """
     apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
+    cfg = with_default_action_noise(cfg)
     clock_key = getattr(cfg.model, "clock_key", None)
     data_keys = tuple(dict.fromkeys([*data_keys, *([clock_key] if clock_key else [])]))
     from envs import make_env

@@ -96,20 +96,34 @@ def _canonical(obj: Any) -> Any:
     raise ValueError(f"cannot put a {type(obj).__name__} into a demo cache key: {obj!r}")
 
 
-def expert_version(task: str) -> str:
-    """``EXPERT_VERSION`` of the module that registers the task's expert (``"unversioned"`` if it has none).
-
-    A module may version its experts one by one with a ``{task: version}`` mapping, so changing one controller
-    does not invalidate the cached demos of the others."""
+def _expert_module_setting(task: str, name: str, default: Any) -> Any:
+    """Attribute ``name`` of the module that registers the task's expert, looked up per task when it is a
+    ``{task: value}`` mapping; ``default`` when the task has no expert or the module does not set it."""
     from envs.experts import base
 
     base._load_builtin_experts()
     factory = base._lookup(task)
     if factory is None:
-        return "no-expert"
+        return None
     module = sys.modules.get(getattr(factory, "__module__", ""), None)
-    version = getattr(module, "EXPERT_VERSION", "unversioned")
-    return str(version.get(task, "unversioned") if isinstance(version, Mapping) else version)
+    value = getattr(module, name, default)
+    return value.get(task, default) if isinstance(value, Mapping) else value
+
+
+def expert_version(task: str) -> str:
+    """``EXPERT_VERSION`` of the module that registers the task's expert (``"unversioned"`` if it has none).
+
+    A module may version its experts one by one with a ``{task: version}`` mapping, so changing one controller
+    does not invalidate the cached demos of the others."""
+    version = _expert_module_setting(task, "EXPERT_VERSION", "unversioned")
+    return "no-expert" if version is None else str(version)
+
+
+def default_action_noise(task: str) -> float:
+    """The DART execution-noise std the task's expert module recommends for its demos (``DEMO_ACTION_NOISE``;
+    0 when it names none): the std at which that expert still succeeds reliably and its demos trained best."""
+    noise = _expert_module_setting(task, "DEMO_ACTION_NOISE", 0.0)
+    return 0.0 if noise is None else float(noise)
 
 
 def demo_config(
