@@ -8,13 +8,12 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from agents.diffusion_policy import DiffusionPolicy
-from agents.dp3 import obs_shapes
+from agents.dp3 import clock_keys, obs_shapes, state_encoders
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
 from encoders.image import ImageEncoder
 from encoders.observation import ObservationEncoder
-from encoders.state import StateEncoder
 
 
 @dataclass
@@ -42,6 +41,7 @@ class DPConfig:
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     fast_short_conv: bool = True
+    clock_key: str | None = None          # e.g. "episode_progress": also condition on the episode clock
 
     def __post_init__(self):
         self.down_dims = tuple(self.down_dims)
@@ -64,7 +64,7 @@ def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
                   batch_dims: int = 0) -> tuple[DiffusionPolicy, DiffusionLoss]:
     """Build a Diffusion Policy and its loss; ``obs_spec_or_shapes`` gives ``pixels`` ``(H, W, 3)`` or
     ``(V, H, W, 3)`` and ``agent_pos`` ``(S,)``. Fit normalisers with ``policy.fit_normalizers(demos)``."""
-    shapes = obs_shapes(obs_spec_or_shapes, [cfg.image_key, cfg.state_key], batch_dims)
+    shapes = obs_shapes(obs_spec_or_shapes, [cfg.image_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     img, state = shapes[cfg.image_key], shapes[cfg.state_key]
     if len(img) not in (3, 4) or img[-1] != 3:
         raise ValueError(f"image shape must be (H, W, 3) or (V, H, W, 3), got {img}")
@@ -72,7 +72,7 @@ def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
     encoder = ObservationEncoder(
         {
             cfg.image_key: ImageEncoder(crop if cfg.crop_ratio < 1 else None, cfg.image_out_dim, cfg.image_pool),
-            cfg.state_key: StateEncoder(state[-1], cfg.state_hidden_dims),
+            **state_encoders(cfg, state[-1]),
         },
         shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer({cfg.state_key: state[-1]}),
     )

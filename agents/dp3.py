@@ -101,7 +101,7 @@ def obs_shapes(obs_spec_or_shapes, keys, batch_dims: int = 0) -> dict[str, tuple
 
 
 def state_encoders(cfg, state_dim: int) -> dict:
-    """The low-dimensional encoders of DP3 and DP4: the state MLP under ``cfg.state_key`` and, when
+    """The low-dimensional encoders of DP, DP3 and DP4: the state MLP under ``cfg.state_key`` and, when
     ``cfg.clock_key`` is set, a :class:`ClockEncoder` of the episode clock under it (not normalised: it is in
     [0, 1] already)."""
     encoders = {cfg.state_key: StateEncoder(state_dim, cfg.state_hidden_dims)}
