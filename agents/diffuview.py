@@ -45,6 +45,7 @@ from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet
 from agents.normalizer import MinMaxNormalizer
+from agents.training.user_errors import MissingInputError
 from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
 from encoders.diffuview.observation import DiffuViewObservationEncoder
 from encoders.diffuview.qformer import FiLMQFormer
@@ -174,7 +175,7 @@ def _run_config(path: str | Path) -> tuple[Path, dict]:
         data = json.loads(meta.read_text()).get("config")
         if isinstance(data, Mapping):
             return path, dict(data)
-    raise FileNotFoundError(f"no stage-1 config.json found for pretrained={str(path)!r} (expected a run dir of "
+    raise MissingInputError(f"no stage-1 config.json found for pretrained={str(path)!r} (expected a run dir of "
                             "recipes/diffuview_pretrain.py or one of its checkpoints/step_* dirs)")
 
 

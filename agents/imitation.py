@@ -36,6 +36,7 @@ from agents.training import (
     resolve_device,
     seed_everything,
 )
+from agents.training.run_dir import claim_run_dir
 
 __all__ = [
     "AgentParts", "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
@@ -67,6 +68,8 @@ class DataConfig:
     max_attempts: int | None = field(default=None, metadata={"fingerprint": False})
     """expert episodes tried before demo collection gives up; None = the expert's ``attempts_per_demo`` x
     ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
+    rebuild: bool = field(default=False, metadata={"fingerprint": False})
+    """collect the demos again, replacing a cached copy (e.g. one reported as damaged)."""
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(s) for s in self.image_size)
@@ -161,12 +164,26 @@ def run_imitation(
 ) -> dict[str, Any]:
     """Run one full experiment and return its summary (also written to ``<run_dir>/results.{json,md}``).
 
+    The task and device are checked and the run dir claimed (locked; a non-empty one refused unless resuming or
+    overwriting; a resume's checkpoint checked) before anything is written (``agents.training.run_dir``).
+
     Args:
         cfg: the resolved config (saved with every checkpoint by the trainer).
         build_agent: ``(cfg.model, {key: per-step shape}, action_dim) -> AgentParts``.
         data_keys: observation keys recorded in the demos (everything the agent or its world model reads);
             the model's ``clock_key`` (DP3/DP4 with the episode clock on) is added to them.
     """
+    from envs.tasks import get_task
+
+    get_task(cfg.task)  # an unknown task is a one-line error before any folder is made
+    resolve_device(cfg.train.device)
+    with claim_run_dir(cfg.run_dir, agent=cfg.agent, config=cfg, resume=cfg.train.resume,
+                       overwrite=cfg.train.overwrite):
+        return _run_claimed(cfg, build_agent, data_keys)
+
+
+def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], data_keys: Sequence[str]
+                 ) -> dict[str, Any]:
     apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
     cfg = with_default_action_noise(cfg)
     clock_key = getattr(cfg.model, "clock_key", None)
@@ -176,7 +193,6 @@ def run_imitation(
 
     seed_everything(cfg.train.seed)
     run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.train.device)
     timings: dict[str, float] = {}
 
@@ -186,7 +202,7 @@ def run_imitation(
     demos = collect_demos(
         cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
         min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
-        max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise,
+        max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise, rebuild=cfg.data.rebuild,
     )
     timings["demos_s"] = time.perf_counter() - t0
 
@@ -221,12 +237,11 @@ def run_imitation(
     logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
 
     # 5. train
-    t0 = time.perf_counter()
     try:
         trainer = Trainer(policy, parts.loss, batches, cfg.train, run_dir, evaluate=evaluator, logger=logger,
                           agent=cfg.agent, config=cfg)
         fit_summary = trainer.fit()
-        timings["train_and_eval_s"] = time.perf_counter() - t0
+        timings["train_and_eval_s"] = trainer.elapsed_s  # summed over the processes of a resumed run
         if parts.after_training is not None:
             parts.after_training(run_dir, trainer.ema_model, parts.loss, sampler)
     finally:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Callable, Iterable
@@ -31,11 +32,34 @@ def config_hash(config: dict) -> str:
 
 
 def tensors_sha256(tensors: Iterable[torch.Tensor]) -> str:
-    """SHA-256 (hex) over the raw bytes of CPU tensors, in order (memory-mapped tensors included)."""
+    """SHA-256 (hex) over the raw bytes of CPU tensors, in order (memory-mapped tensors included, read in place)."""
     h = hashlib.sha256()
     for tensor in tensors:
-        h.update(np.ascontiguousarray(tensor.as_subclass(torch.Tensor).numpy()).tobytes())
+        h.update(np.ascontiguousarray(tensor.as_subclass(torch.Tensor).numpy()).reshape(-1).view(np.uint8))
     return h.hexdigest()
+
+
+def _column_name(key: str | tuple[str, ...]) -> str:
+    return key if isinstance(key, str) else "/".join(key)
+
+
+def column_checksums(data: TensorDictBase) -> dict[str, str]:
+    """``{column: SHA-256}`` of every leaf of ``data`` (names as in :func:`column_manifest`)."""
+    return {_column_name(key): tensors_sha256([tensor])
+            for key, tensor in data.items(include_nested=True, leaves_only=True)}
+
+
+def check_column_checksums(path: Path, data: TensorDictBase, metadata: dict, what: str, hint: str) -> None:
+    """Raise ``ValueError`` naming every column of ``data`` whose bytes differ from
+    ``metadata["column_checksums"]`` (or that has no recorded checksum)."""
+    recorded = metadata["column_checksums"]
+    actual = column_checksums(data)
+    bad = sorted(k for k in set(actual) | set(recorded) if actual.get(k) != recorded.get(k))
+    if bad:
+        raise ValueError(
+            f"{what} storage {path / STORAGE_DIR}: column(s) {bad} do not match their checksums in "
+            f"{path / METADATA_FILE} (garbled data); {hint}"
+        )
 
 
 def column_manifest(data: TensorDictBase, storage: Path, batch_dims: int) -> dict:
@@ -44,7 +68,7 @@ def column_manifest(data: TensorDictBase, storage: Path, batch_dims: int) -> dic
     columns = {}
     for key, tensor in data.items(include_nested=True, leaves_only=True):
         file = Path(tensor.filename)
-        name = key if isinstance(key, str) else "/".join(key)
+        name = _column_name(key)
         columns[name] = {
             "file": str(file.relative_to(storage)),
             "dtype": str(tensor.dtype).removeprefix("torch."),
@@ -102,6 +126,32 @@ def check_checksum(path: Path, actual: str, metadata: dict, what: str, hint: str
             f"{what} storage {path / STORAGE_DIR} does not match the checksum in {path / METADATA_FILE} "
             f"(garbled data); {hint}"
         )
+
+
+_TEMP_NAME = re.compile(r"^\.tmp-.+?-(\d+)(?:-[0-9a-f]{8})?$")  # .tmp-<name>-<pid>[-<uuid8>]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
+def remove_dead_temp_folders(parent: Path) -> list[Path]:
+    """Remove the hidden ``.tmp-<name>-<pid>...`` folders under ``parent`` whose writer process no longer runs
+    (killed mid-write); a live writer's folder is left alone. Returns the removed folders."""
+    removed = []
+    if Path(parent).is_dir():
+        for p in Path(parent).iterdir():
+            m = _TEMP_NAME.match(p.name)
+            if m and p.is_dir() and not _pid_alive(int(m.group(1))):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed
 
 
 def temp_folder_for(target: Path) -> Path:

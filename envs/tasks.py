@@ -22,6 +22,13 @@ import difflib
 import numpy as np
 
 
+class UnknownTaskError(KeyError):
+    """A task name that is not in the registry (a user error: recipes print it as one line)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
     """Static description of one task.
@@ -141,7 +148,7 @@ def list_tasks(suite: str | None = None) -> list[str]:
 
 
 def get_task(name: str) -> TaskSpec:
-    """The ``TaskSpec`` of ``name``; ``KeyError`` with close matches otherwise."""
+    """The ``TaskSpec`` of ``name``; :class:`UnknownTaskError` (a ``KeyError``) with close matches otherwise."""
     if isinstance(name, TaskSpec):
         return name
     if name in _REGISTRY:
@@ -152,7 +159,7 @@ def get_task(name: str) -> TaskSpec:
         return _REGISTRY[matches[0]]
     close = difflib.get_close_matches(name, list(_REGISTRY), n=5, cutoff=0.5)
     hint = f" Did you mean one of {close}?" if close else ""
-    raise KeyError(
+    raise UnknownTaskError(
         f"unknown task {name!r}.{hint} Adroit tasks: {list_tasks('adroit')}; all "
         f"{len(list_tasks('metaworld'))} MetaWorld tasks via envs.list_tasks('metaworld')."
     )

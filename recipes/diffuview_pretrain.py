@@ -236,13 +236,24 @@ def resolve(cfg: DiffuViewPretrainConfig) -> DiffuViewPretrainConfig:
 
 
 def main(argv=None) -> dict:
+    from agents.training.run_dir import claim_run_dir, hold_run_dir_lock
+
     cfg = resolve(parse_config(DiffuViewPretrainConfig, {"quick": quick, "paper": paper}, argv,
                                default_preset="quick"))
     if resolve_device(cfg.train.device).type == "cpu":
         torch.set_num_threads(1)  # CONVENTIONS.md: small ops are slower with two threads on the shared cores
+    if cfg.eval_only:  # reads the checkpoints, writes only the tables and grids
+        guard = hold_run_dir_lock(cfg.run_dir)
+    else:
+        guard = claim_run_dir(cfg.run_dir, agent=cfg.agent, config=cfg, resume=cfg.train.resume,
+                              overwrite=cfg.train.overwrite)
+    with guard:
+        return _pretrain(cfg)
+
+
+def _pretrain(cfg: DiffuViewPretrainConfig) -> dict:
     seed_everything(cfg.train.seed)
     run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     device = resolve_device(cfg.train.device)
     t0 = time.perf_counter()
     datasets = load_datasets(cfg, progress=cfg.train.progress_bar)
@@ -305,4 +316,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from agents.training.user_errors import run_cli
+
+    run_cli(main)  # user errors: one line on stderr, exit status 2

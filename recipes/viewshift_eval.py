@@ -214,4 +214,6 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    from agents.training.user_errors import run_cli
+
+    run_cli(main)  # user errors: one line on stderr, exit status 2

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -99,11 +101,12 @@ def test_partial_and_temp_checkpoints_are_ignored(tmp_path):
     trainer = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
     trainer.fit()
     ck = tmp_path / "r" / "checkpoints"
-    (ck / ".tmp-step_00000015-123").mkdir()  # a writer killed mid-write
+    stale = ck / f".tmp-step_00000015-{_dead_pid()}"
+    stale.mkdir()  # a writer killed mid-write
     (ck / "step_00000020").mkdir()           # a directory without meta.json is not a checkpoint
     resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
     assert resumed.checkpoints.latest().name == "step_00000010"
-    assert not (ck / ".tmp-step_00000015-123").exists()  # stale temp dirs are cleaned up
+    assert not stale.exists()  # stale temp dirs are cleaned up
 
 
 def _run_toy(run_dir, *extra, **popen_kw):
@@ -145,3 +148,167 @@ def test_fingerprint_round_trip_via_dataclass_replace(tmp_path):
     again = _trainer(tmp_path / "r", steps=10, resume=True, log_every=1, checkpoint_every=3)
     assert again.fit()["step"] == 10
     assert dataclasses.is_dataclass(again.cfg)
+
+
+# ------------------------------------------------------------------------------------------- damaged checkpoints
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def _truncate(file: Path) -> None:
+    file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
+
+
+@pytest.mark.parametrize("damage", ["weights.safetensors", "state.pt", "ema.safetensors", "nan", "meta.json"])
+def test_damaged_newest_checkpoint_is_named_and_resume_falls_back(tmp_path, damage, capsys):
+    from safetensors.torch import save_file
+
+    from agents.training import CheckpointCorruptError
+
+    _trainer(tmp_path / "r", steps=10, checkpoint_every=5).fit()
+    newest = tmp_path / "r" / "checkpoints" / "step_00000010"
+    if damage == "nan":  # the file is whole, its values are not
+        tensors = load_file(newest / "weights.safetensors")
+        name = min(k for k in tensors if tensors[k].is_floating_point())
+        tensors[name][0] = float("nan")
+        save_file(tensors, newest / "weights.safetensors")
+        expected = r"weights\.safetensors holds NaN/Inf"
+    elif damage == "meta.json":
+        (newest / "meta.json").write_text("{trunc")
+        expected = r"meta\.json is damaged"
+    else:
+        _truncate(newest / damage)
+        expected = rf"{damage.replace('.', '[.]')} is damaged"
+    victim = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
+    with pytest.raises(CheckpointCorruptError, match=expected):
+        victim.checkpoints.load(newest, victim.modules, ema_model=victim.ema.model)
+    resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
+    if damage != "meta.json":  # an unreadable meta.json is not listed as a resumable checkpoint at all
+        assert resumed.resume() and resumed.step == 5
+        assert re.search(rf"skipping damaged checkpoint step_00000010: .*{expected}", capsys.readouterr().err)
+
+
+def test_every_checkpoint_damaged_is_one_clear_error(tmp_path):
+    from agents.training import CheckpointCorruptError
+
+    _trainer(tmp_path / "r", steps=10, checkpoint_every=5).fit()
+    for ckpt in (tmp_path / "r" / "checkpoints").iterdir():
+        _truncate(ckpt / "state.pt")
+    with pytest.raises(CheckpointCorruptError, match=r"every checkpoint .* is damaged \(step_00000010, step_00000005\)"):
+        _trainer(tmp_path / "r", steps=10, checkpoint_every=5, resume=True).fit()
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path):
+    from agents.training.checkpoint import NoCheckpointError
+
+    with pytest.raises(NoCheckpointError, match="nothing to resume"):
+        _trainer(tmp_path / "typo", steps=10, resume=True).fit()
+    assert not (tmp_path / "typo" / "config.json").exists()
+
+
+def test_temp_dirs_of_a_live_writer_are_kept(tmp_path):
+    ck = tmp_path / "r" / "checkpoints"
+    live, dead = ck / f".tmp-step_00000015-{os.getppid()}", ck / f".tmp-step_00000015-{_dead_pid()}"
+    live.mkdir(parents=True)
+    dead.mkdir()
+    _trainer(tmp_path / "r")
+    assert live.exists() and not dead.exists()
+
+
+# ------------------------------------------------------------------------------------------- resumed records
+def _steps(file: Path) -> list[int]:
+    return [json.loads(line)["step"] for line in file.read_text().splitlines()]
+
+
+def test_resume_drops_replayed_records_and_accumulates_wall_time(tmp_path):
+    run = tmp_path / "part"
+    part = _trainer(run, steps=24, checkpoint_every=8, log_every=1)
+    part._fit_started = time.perf_counter() - 100.0  # as if the first process had run 100 s
+    for _ in range(11):  # killed at step 11, last checkpoint at 8
+        part.train_step(part._next_batch())
+        part._flush_window()
+        if part.step % 8 == 0:
+            part.save_checkpoint()
+    (run / "evals.jsonl").write_text('{"step": 8}\n{"step": 10}\n')
+    resumed = _trainer(run, steps=24, checkpoint_every=8, log_every=1, resume=True)
+    resumed.fit()
+    assert _steps(run / "metrics.jsonl") == list(range(1, 25))  # 9-11 once, not twice
+    assert _steps(run / "evals.jsonl") == [8]
+    assert resumed.elapsed_s >= 100.0
+    state = torch.load(run / "checkpoints" / "step_00000024" / "state.pt", weights_only=True)
+    assert state["elapsed_s"] >= 100.0
+
+
+def test_nan_stop_logs_the_steps_computed_before_it(tmp_path):
+    from agents.training import NonFiniteLossError
+
+    torch.manual_seed(0)
+    model = ToyModel()
+    cfg = small_train_config(steps=30, log_every=50)
+    trainer = Trainer(model, ToyLoss(model, nan_at=2), make_batches(cfg.seed), cfg, tmp_path / "r", agent="toy")
+    with pytest.raises(NonFiniteLossError):
+        trainer.fit()
+    (record,) = [json.loads(line) for line in (tmp_path / "r" / "metrics.jsonl").read_text().splitlines()]
+    assert record["step"] == 2 and "train/loss" in record
+
+
+# ------------------------------------------------------------------------------------------- Ctrl-C
+class _InterruptAt(ToyLoss):
+    """Sends this process SIGINT from inside training step ``at`` (0-based), as a Ctrl-C would."""
+
+    def __init__(self, model, at):
+        super().__init__(model)
+        self.at = at
+
+    def forward(self, td):
+        if self.current_step == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return super().forward(td)
+
+
+def test_ctrl_c_mid_step_saves_that_step_and_prints_the_resume_command(tmp_path, capsys, monkeypatch):
+    from agents.training.interrupt import TrainingInterrupted
+
+    monkeypatch.setattr(sys, "argv", ["recipes/toy.py", "--run_dir", "x", "--overwrite"])
+    full = _trainer(tmp_path / "full", steps=24, checkpoint_every=8)
+    full.fit()
+    torch.manual_seed(0)
+    model = ToyModel()
+    cfg = small_train_config(steps=24, checkpoint_every=8)
+    victim = Trainer(model, _InterruptAt(model, at=10), make_batches(cfg.seed, cfg.batch_size), cfg,
+                     tmp_path / "part", agent="toy")
+    with pytest.raises(TrainingInterrupted):
+        victim.fit()
+    err = capsys.readouterr().err
+    assert "step_00000011 (step 11) saved" in err and "python recipes/toy.py --run_dir x --resume" in err
+    resumed = _trainer(tmp_path / "part", steps=24, checkpoint_every=8, resume=True)
+    resumed.fit()
+    _assert_same_training_state(full, resumed)
+
+
+def test_ctrl_c_during_evaluation_evaluates_that_step_on_resume(tmp_path):
+    from agents.training.interrupt import TrainingInterrupted
+
+    calls = []
+
+    def evaluate(model, step):
+        calls.append(step)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)  # the interrupt lands here
+        return {"success_rate": 0.5}
+
+    def trainer(resume=False):
+        torch.manual_seed(0)
+        model = ToyModel()
+        cfg = small_train_config(steps=10, eval_every=5, checkpoint_every=10, resume=resume)
+        return Trainer(model, ToyLoss(model), make_batches(cfg.seed), cfg, tmp_path / "r", evaluate=evaluate,
+                       agent="toy")
+
+    with pytest.raises(TrainingInterrupted):
+        trainer().fit()
+    assert read_checkpoint_meta(tmp_path / "r" / "checkpoints" / "step_00000005")["step"] == 5
+    trainer(resume=True).fit()
+    assert calls == [5, 5, 10] and _steps(tmp_path / "r" / "evals.jsonl") == [5, 10]

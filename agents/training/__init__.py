@@ -4,8 +4,10 @@ See ``docs/training.md`` for the walk-through and the resumable batch-source pro
 """
 from agents.training.batches import StepSeededBatches, batch_generator
 from agents.training.checkpoint import (
+    CheckpointCorruptError,
     CheckpointManager,
     CheckpointMismatchError,
+    NoCheckpointError,
     capture_rng_state,
     load_weights,
     read_checkpoint_meta,
@@ -35,10 +37,12 @@ from agents.training.trainer import (
 
 __all__ = [
     "EMA",
+    "CheckpointCorruptError",
     "CheckpointManager",
     "CheckpointMismatchError",
     "EvalConfig",
     "ExperimentConfig",
+    "NoCheckpointError",
     "NonFiniteLossError",
     "RunLogger",
     "StepSeededBatches",

@@ -13,7 +13,10 @@ killed at any moment leaves either the previous checkpoints or the new complete 
 the newest ``keep`` checkpoints are kept.
 
 Loading checks the agent name and the config fingerprint first and raises :class:`CheckpointMismatchError`
-naming what differs (e.g. ``train.lr: 0.0001 in checkpoint, 0.0003 now``) before touching any weights.
+naming what differs (e.g. ``train.lr: 0.0001 in checkpoint, 0.0003 now``) before touching any weights. Then every
+file is read and checked (readable, complete, finite weights) before any module is changed: a damaged file raises
+:class:`CheckpointCorruptError` naming it, and :meth:`CheckpointManager.load_newest` falls back to the newest
+intact checkpoint, saying which it skipped and why.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import os
 import random
 import re
 import shutil
+import sys
 import time
 from collections.abc import Mapping
 from pathlib import Path
@@ -32,10 +36,14 @@ import torch
 from torch import nn
 
 from agents.training.config import config_fingerprint, config_to_dict, fingerprint_items
+from agents.training.user_errors import UserError
+from envs.cache_files import remove_dead_temp_folders
 
 __all__ = [
+    "CheckpointCorruptError",
     "CheckpointManager",
     "CheckpointMismatchError",
+    "NoCheckpointError",
     "capture_rng_state",
     "load_weights",
     "read_checkpoint_meta",
@@ -45,8 +53,39 @@ __all__ = [
 _STEP_DIR = re.compile(r"^step_(\d{8,})$")
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(UserError, ValueError):
     """The checkpoint belongs to another agent or was trained under an incompatible config."""
+
+
+class CheckpointCorruptError(UserError, ValueError):
+    """A checkpoint file is missing, truncated, unreadable or holds non-finite weights; the message names it."""
+
+
+class NoCheckpointError(UserError, FileNotFoundError):
+    """A resume was asked for but the run dir holds no checkpoint."""
+
+
+def _read_file(file: Path, reader):
+    """``reader(file)``, with any failure to read it turned into a :class:`CheckpointCorruptError` naming it."""
+    if not file.is_file():
+        raise CheckpointCorruptError(f"checkpoint file {file} is missing")
+    try:
+        return reader(file)
+    except Exception as err:  # whatever the reader raises, the file is unusable
+        raise CheckpointCorruptError(
+            f"checkpoint file {file} is damaged ({type(err).__name__}: {' '.join(str(err).split())})") from err
+
+
+def read_tensors(file: Path) -> dict[str, torch.Tensor]:
+    """All tensors of a ``.safetensors`` file, refusing a damaged file or NaN/Inf values (named in the error)."""
+    from safetensors.torch import load_file
+
+    tensors = _read_file(Path(file), lambda f: load_file(str(f)))
+    bad = [k for k, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise CheckpointCorruptError(
+            f"checkpoint file {file} holds NaN/Inf values in {len(bad)} tensor(s), e.g. {sorted(bad)[:3]}")
+    return tensors
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -109,11 +148,14 @@ def _fsync_file(path: Path) -> None:
 
 
 def read_checkpoint_meta(path: str | Path) -> dict[str, Any]:
-    """The ``meta.json`` of a checkpoint directory."""
+    """The ``meta.json`` of a checkpoint directory (unreadable JSON is a :class:`CheckpointCorruptError`)."""
     meta = Path(path) / "meta.json"
     if not meta.exists():
         raise FileNotFoundError(f"{path} is not a checkpoint directory (no meta.json)")
-    return json.loads(meta.read_text())
+    data = _read_file(meta, lambda f: json.loads(f.read_text()))
+    if not isinstance(data, dict):
+        raise CheckpointCorruptError(f"checkpoint file {meta} is damaged (not a JSON object)")
+    return data
 
 
 class CheckpointManager:
@@ -149,10 +191,9 @@ class CheckpointManager:
         return ckpts[-1] if ckpts else None
 
     def _remove_stale_temp_dirs(self) -> None:
-        if self.directory.exists():
-            for p in self.directory.iterdir():
-                if p.name.startswith(".tmp-"):
-                    shutil.rmtree(p, ignore_errors=True)
+        """Drop the temp dirs of writers killed mid-write; a live writer's (another process reading this run,
+        e.g. an evaluation script) is left alone."""
+        remove_dead_temp_folders(self.directory)
 
     # -- saving -------------------------------------------------------------------------------------------------
     def save(self, step: int, modules: nn.Module, state: Mapping[str, Any], ema_model: nn.Module | None = None,
@@ -223,17 +264,55 @@ class CheckpointManager:
 
     def load(self, path: str | Path, modules: nn.Module, ema_model: nn.Module | None = None,
              map_location: str | torch.device = "cpu") -> dict[str, Any]:
-        """Verify, then load weights into ``modules`` (and ``ema_model``) and return the ``state.pt`` dict."""
+        """Verify, read and check every file, then load weights into ``modules`` (and ``ema_model``) and return the
+        ``state.pt`` dict. A damaged file raises :class:`CheckpointCorruptError` before any module is changed."""
         from safetensors.torch import load_model
 
         path = Path(path)
         meta = self.verify(path)
-        load_model(modules, str(path / "weights.safetensors"), strict=True)
+        if ema_model is not None and not meta.get("has_ema", False):
+            raise CheckpointMismatchError(f"checkpoint {path} has no EMA weights but this run uses EMA")
+        files = [path / "weights.safetensors"] + ([path / "ema.safetensors"] if ema_model is not None else [])
+        for file in files:
+            read_tensors(file)  # the check; safetensors' load_model below restores tensors shared by several names
+        state = _read_file(path / "state.pt",
+                           lambda f: torch.load(f, map_location=map_location, weights_only=True))
+        load_model(modules, str(files[0]), strict=True)
         if ema_model is not None:
-            if not meta.get("has_ema", False):
-                raise CheckpointMismatchError(f"checkpoint {path} has no EMA weights but this run uses EMA")
-            load_model(ema_model, str(path / "ema.safetensors"), strict=True)
-        return torch.load(path / "state.pt", map_location=map_location, weights_only=True)
+            load_model(ema_model, str(files[1]), strict=True)
+        return state
+
+    def load_newest(self, modules: nn.Module, ema_model: nn.Module | None = None,
+                    map_location: str | torch.device = "cpu") -> tuple[Path | None, dict[str, Any] | None]:
+        """Load the newest intact checkpoint: ``(path, state)``, or ``(None, None)`` when there is none.
+
+        Damaged checkpoints are skipped newest first, each reported on stderr with the reason; when every one is
+        damaged, :class:`CheckpointCorruptError` lists them. A config or agent mismatch is never skipped."""
+        skipped = []
+        for path in reversed(self.checkpoints()):
+            try:
+                return path, self.load(path, modules, ema_model=ema_model, map_location=map_location)
+            except CheckpointCorruptError as err:
+                print(f"[rl4d] skipping damaged checkpoint {path.name}: {err}", file=sys.stderr, flush=True)
+                skipped.append(path.name)
+        if skipped:
+            raise CheckpointCorruptError(
+                f"every checkpoint in {self.directory} is damaged ({', '.join(skipped)}); nothing to resume from")
+        return None, None
+
+    def verify_newest(self) -> Path:
+        """The newest checkpoint whose ``meta.json`` reads, after checking its agent and config fingerprint; a
+        cheap check (no weights read) for before a resumed run writes anything. Raises
+        :class:`NoCheckpointError` when there is none, :class:`CheckpointMismatchError` on a mismatch."""
+        for path in reversed(self.checkpoints()):
+            try:
+                self.verify(path)
+            except CheckpointCorruptError:
+                continue  # load_newest reports and skips it
+            return path
+        raise NoCheckpointError(
+            f"nothing to resume: {self.directory} holds no checkpoint; start the run without --resume (add "
+            "--overwrite to move its old files aside) or point --run_dir at the run to continue")
 
 
 def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent: str | None = None) -> dict:
@@ -244,7 +323,7 @@ def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent:
     Returns the checkpoint meta.
     """
     from safetensors import safe_open
-    from safetensors.torch import load_file, load_model
+    from safetensors.torch import load_model
 
     path = Path(path)
     if not (path / "meta.json").exists():
@@ -258,10 +337,11 @@ def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent:
     if which == "ema":
         if not meta.get("has_ema"):
             raise FileNotFoundError(f"checkpoint {path} has no EMA weights; use which='model'")
+        read_tensors(path / "ema.safetensors")
         load_model(module, str(path / "ema.safetensors"), strict=True)
     elif which == "model":
         file = str(path / "weights.safetensors")
-        tensors = load_file(file)
+        tensors = read_tensors(path / "weights.safetensors")
         with safe_open(file, "pt") as f:
             aliases = f.metadata() or {}  # dropped duplicate name -> kept name (tied tensors stored once)
         wanted = [k for k in set(tensors) | set(aliases) if k.startswith("model.")]

@@ -26,6 +26,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
+from agents.training.user_errors import ConfigError
+
 __all__ = [
     "EvalConfig",
     "ExperimentConfig",
@@ -105,7 +107,12 @@ class TrainConfig:
     eval_every: int = _runtime(0)
     """steps between evaluations; 0 = only at the end."""
     resume: bool = _runtime(False)
-    """continue from the newest checkpoint in the run dir (starts fresh when there is none)."""
+    """continue from the newest intact checkpoint in the run dir (refused when there is none, or when it was
+    written by another agent or config); ``--resume`` for short."""
+    overwrite: bool = _runtime(False)
+    """start fresh in a run dir that holds a run, after moving that run aside to the hidden sibling
+    ``.<run dir name>.old-<timestamp>``; ``--overwrite`` for short. Without it (or --resume) a non-empty run dir
+    is refused."""
     progress_bar: bool = _runtime(True)
 
     def __post_init__(self) -> None:
@@ -249,29 +256,34 @@ def parse_config(
         argv: arguments without the program name; ``sys.argv[1:]`` when None.
         default_preset: preset used when ``--preset`` is not given; the class defaults when None.
 
-    ``--resume`` (bare) is shorthand for ``--train.resume True``.
+    ``--resume`` and ``--overwrite`` (bare) are shorthand for ``--train.resume True`` / ``--train.overwrite True``.
 
     Returns the validated config. Unknown flags, bad values and failed validation print tyro's message and exit
-    with status 2 (``SystemExit``); an unknown preset raises ``ValueError`` listing the valid names.
+    with status 2 (``SystemExit``); an unknown preset raises :class:`ConfigError` (a ``ValueError``) listing the
+    valid names.
     """
     import tyro
 
     presets = dict(presets or {})
     argv = list(sys.argv[1:] if argv is None else argv)
     name, rest = _pop_preset(argv)
-    if "--resume" in rest:  # shorthand for --train.resume True
-        rest = [a for a in rest if a != "--resume"] + ["--train.resume", "True"]
+    for short in ("resume", "overwrite"):  # --resume = --train.resume True
+        if f"--{short}" in rest:
+            rest = [a for a in rest if a != f"--{short}"] + [f"--train.{short}", "True"]
     name = name or default_preset
     if name is None:
         default = None
     else:
         if name not in presets:
-            raise ValueError(f"unknown preset {name!r}; valid presets: {sorted(presets) or 'none defined'}")
+            raise ConfigError(f"unknown preset {name!r}; valid presets: {sorted(presets) or 'none defined'}")
         default = presets[name]()
         if not isinstance(default, config_cls):
             raise TypeError(f"preset {name!r} returned {type(default).__name__}, expected {config_cls.__name__}")
-    if description is None and presets:
-        description = f"presets (choose with --preset NAME, before other flags take effect): {', '.join(presets)}"
+    if description is None:
+        preset_line = (f"--preset NAME picks the defaults ({', '.join(presets)}) before other flags take effect; "
+                       if presets else "")
+        description = (f"{preset_line}--resume continues the run in --run_dir from its newest intact checkpoint; "
+                       "--overwrite moves an existing run in --run_dir aside and starts fresh")
     return tyro.cli(
         config_cls,
         default=default,

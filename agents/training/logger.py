@@ -19,7 +19,7 @@ import torch
 
 from agents.training.config import WandbConfig
 
-__all__ = ["RunLogger"]
+__all__ = ["RunLogger", "drop_records_after"]
 
 
 def _to_python(value: Any) -> Any:
@@ -74,6 +74,14 @@ class RunLogger:
         if self._wandb_run is not None:
             self._wandb_run.log({k: v for k, v in clean.items() if isinstance(v, (int, float))}, step=int(step))
 
+    def drop_records_after(self, step: int) -> int:
+        """Remove the JSONL records past ``step`` (a resumed run writes them again); returns how many."""
+        self._file.close()
+        try:
+            return drop_records_after(self.path, step)
+        finally:
+            self._file = open(self.path, "a", buffering=1)  # noqa: SIM115 - kept open for the logger's life
+
     def log_video(self, path: str | Path, step: int, key: str = "eval/video", fps: int = 20) -> None:
         """Record a saved GIF/MP4 (path in the JSONL; the file itself in wandb)."""
         self._file.write(json.dumps({"step": int(step), "time": round(time.time(), 3), key: str(path)}) + "\n")
@@ -94,6 +102,29 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def drop_records_after(path: str | Path, step: int) -> int:
+    """Rewrite the JSONL file ``path`` without the records whose ``step`` exceeds ``step`` (and without lines that
+    do not parse: the torn last line of a killed run); returns how many lines went. Atomic (temp + rename)."""
+    path = Path(path)
+    if not path.is_file():
+        return 0
+    lines = path.read_text().splitlines()
+    kept = []
+    for line in lines:
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and isinstance(record.get("step"), int) and record["step"] > step:
+            continue
+        kept.append(line)
+    if len(kept) != len(lines):
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text("".join(f"{line}\n" for line in kept))
+        os.replace(tmp, path)
+    return len(lines) - len(kept)
 
 
 def _json_default(value: Any) -> Any:

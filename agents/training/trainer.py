@@ -14,6 +14,11 @@ One step (``step`` = number of optimiser steps already taken, 0-based index of t
 Evaluation runs under a saved-and-restored RNG state, so evaluating (or not) never changes the training
 trajectory; together with the checkpointed RNG, optimiser, scheduler, EMA and batch-source state this makes a
 killed-and-resumed run bitwise equal to an uninterrupted one on CPU.
+
+Resuming checks the checkpoint before ``config.json`` is rewritten, falls back past damaged checkpoints, drops the
+``metrics.jsonl`` / ``evals.jsonl`` records past the checkpoint's step (the resumed run writes them again) and
+carries the wall time on (``elapsed_s``). Ctrl-C finishes the current step, saves a checkpoint and prints the
+command that resumes (``interrupt.py``).
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ import json
 import logging
 import math
 import random
+import sys
 import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping
@@ -32,10 +38,18 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.training.checkpoint import CheckpointManager, capture_rng_state, restore_rng_state
+from agents.training.checkpoint import (
+    CheckpointManager,
+    capture_rng_state,
+    read_checkpoint_meta,
+    restore_rng_state,
+)
 from agents.training.config import TrainConfig, save_config
 from agents.training.ema import EMA
-from agents.training.logger import RunLogger
+from agents.training.interrupt import StepBoundaryInterrupt, TrainingInterrupted, resume_command
+from agents.training.logger import RunLogger, drop_records_after
+from agents.training.run_dir import hold_run_dir_lock
+from agents.training.user_errors import ConfigError
 
 __all__ = ["NonFiniteLossError", "Trainer", "apply_num_threads", "make_adamw", "resolve_device", "seed_everything"]
 
@@ -66,9 +80,9 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("train.device='cuda' but no CUDA device is available; use 'auto' or 'cpu'")
+        raise ConfigError("train.device='cuda' but no CUDA device is available; use 'auto' or 'cpu'")
     if name not in ("cpu", "cuda"):
-        raise ValueError(f"train.device must be auto|cpu|cuda, got {name!r}")
+        raise ConfigError(f"train.device must be auto|cpu|cuda, got {name!r}")
     return torch.device(name)
 
 
@@ -156,10 +170,20 @@ class Trainer:
         self._window: dict[str, list[torch.Tensor]] = {}
         self._window_start = (0, time.perf_counter())
         self._log_run_facts = True  # the first log record of each fit() carries train/num_threads
+        self._elapsed_before = 0.0  # wall time of the earlier processes of a resumed run (from the checkpoint)
+        self._fit_started: float | None = None
+        self._evaluating = False
+        self._eval_pending = False  # the checkpoint was saved by Ctrl-C during this step's evaluation
         self.last_eval: dict[str, Any] = {}
         self.last_metrics: dict[str, float] = {}
 
     # -------------------------------------------------------------------------------------------------------
+    @property
+    def elapsed_s(self) -> float:
+        """Wall time spent in ``fit`` (training + evaluation) over every process of this run, resumes included."""
+        running = time.perf_counter() - self._fit_started if self._fit_started is not None else 0.0
+        return self._elapsed_before + running
+
     @property
     def ema_model(self) -> nn.Module:
         """The EMA copy of the model (the model itself when EMA is off). Always in eval mode."""
@@ -177,14 +201,28 @@ class Trainer:
 
     # -------------------------------------------------------------------------------------------------------
     def fit(self) -> dict[str, Any]:
-        """Train to ``total_steps`` (resuming first when ``cfg.resume``); returns final metrics + last eval."""
+        """Train to ``total_steps`` (resuming first when ``cfg.resume``); returns final metrics + last eval.
+        Holds the run dir's lock throughout; a resume is checked before ``config.json`` is written."""
+        try:
+            with hold_run_dir_lock(self.run_dir):
+                return self._fit()
+        finally:
+            if self._own_logger:
+                self.logger.close()
+
+    def _fit(self) -> dict[str, Any]:
         from tqdm.auto import tqdm
 
-        save_config(self.config, self.run_dir)
         if self.cfg.resume:
+            self.checkpoints.verify_newest()  # NoCheckpointError / CheckpointMismatchError before any write
             self.resume()
+        save_config(self.config, self.run_dir)
+        self._fit_started = time.perf_counter()
+        if self._eval_pending:  # interrupted during this step's evaluation last time
+            self.run_evaluation()
+            self._eval_pending = False
         if self.step >= self.total_steps:
-            log.info("run already complete at step %d", self.step)
+            print(f"[rl4d] {self.agent}: run already complete at step {self.step}", flush=True)
             return {"step": self.step, **self.last_metrics, **self.last_eval}
         print(f"[rl4d] training {self.agent}: step {self.step} -> {self.total_steps} on {self.device.type}, "
               f"{self.num_threads} torch thread(s)", flush=True)
@@ -192,23 +230,49 @@ class Trainer:
         bar = tqdm(total=self.total_steps, initial=self.step, disable=not self.cfg.progress_bar,
                    desc=self.agent, dynamic_ncols=True)
         self._window_start = (self.step, time.perf_counter())
+        interrupt = StepBoundaryInterrupt()
         try:
-            while self.step < self.total_steps:
-                self.train_step(self._next_batch())
-                bar.update(1)
-                final = self.step == self.total_steps
-                if self.step % self.cfg.log_every == 0 or final:
-                    metrics = self._flush_window()
-                    bar.set_postfix(loss=f"{metrics.get('loss', float('nan')):.4g}")
-                if final or (self.cfg.eval_every and self.step % self.cfg.eval_every == 0):
-                    self.run_evaluation()
-                if final or self.step % self.cfg.checkpoint_every == 0:
-                    self.save_checkpoint()
+            with interrupt:
+                while self.step < self.total_steps:
+                    with interrupt.step():
+                        self.train_step(self._next_batch())
+                        bar.update(1)
+                        final = self.step == self.total_steps
+                        if self.step % self.cfg.log_every == 0 or final:
+                            metrics = self._flush_window()
+                            bar.set_postfix(loss=f"{metrics.get('loss', float('nan')):.4g}")
+                    if final or (self.cfg.eval_every and self.step % self.cfg.eval_every == 0):
+                        self._evaluating = True
+                        self.run_evaluation()
+                        self._evaluating = False
+                    if final or self.step % self.cfg.checkpoint_every == 0:
+                        with interrupt.step():
+                            self.save_checkpoint()
+        except NonFiniteLossError:
+            if self._window:
+                self._flush_window()  # log the steps computed before the stop
+            raise
+        except KeyboardInterrupt:
+            raise self._interrupted(torn=interrupt.torn) from None
         finally:
             bar.close()
-            if self._own_logger:
-                self.logger.close()
         return {"step": self.step, **self.last_metrics, **{f"eval/{k}": v for k, v in self.last_eval.items()}}
+
+    def _interrupted(self, torn: bool) -> TrainingInterrupted:
+        """After Ctrl-C: save a checkpoint of the current step unless it exists or the state may be mid-step;
+        print what is on disk and the command that resumes."""
+        latest = self.checkpoints.latest()
+        saved_step = read_checkpoint_meta(latest)["step"] if latest is not None else None
+        if not torn and saved_step != self.step:
+            latest, saved_step = self.save_checkpoint(eval_pending=self._evaluating), self.step
+        if latest is None:
+            msg = f"interrupted at step {self.step} before any checkpoint; nothing to resume from"
+        else:
+            how = "saved" if saved_step == self.step else "is the last one (interrupted mid-step, nothing saved)"
+            msg = (f"interrupted at step {self.step}; checkpoint {latest} (step {saved_step}) {how}. "
+                   f"Resume with: {resume_command()}")
+        print(f"\n[rl4d] {msg}", file=sys.stderr, flush=True)
+        return TrainingInterrupted(msg)
 
     def _next_batch(self):
         if self._iterator is None:
@@ -339,23 +403,31 @@ class Trainer:
             "rng": capture_rng_state(),
             "epoch": self.epoch,
             "batches": self.batches.state_dict() if hasattr(self.batches, "state_dict") else None,
+            "elapsed_s": self.elapsed_s,
         }
         return state
 
-    def save_checkpoint(self) -> Path:
-        path = self.checkpoints.save(self.step, self.modules, self._state(),
+    def save_checkpoint(self, eval_pending: bool = False) -> Path:
+        """Checkpoint the current step; ``eval_pending`` marks a step whose evaluation did not finish (Ctrl-C),
+        so the resumed run evaluates it first."""
+        path = self.checkpoints.save(self.step, self.modules, dict(self._state(), eval_pending=eval_pending),
                                      ema_model=self.ema.model if self.ema is not None else None,
                                      extra_meta={"total_steps": self.total_steps})
         log.info("checkpoint %s", path)
         return path
 
     def resume(self, path: str | Path | None = None) -> bool:
-        """Load the newest (or the given) checkpoint; returns False when there is none (fresh start)."""
-        path = Path(path) if path is not None else self.checkpoints.latest()
+        """Load the given checkpoint, or the newest intact one (damaged ones are skipped and reported); returns
+        False when there is none. Records past its step are dropped from the run's JSONL files."""
+        ema_model = self.ema.model if self.ema else None
         if path is None:
-            log.info("no checkpoint in %s; starting fresh", self.checkpoints.directory)
-            return False
-        state = self.checkpoints.load(path, self.modules, ema_model=self.ema.model if self.ema else None)
+            path, state = self.checkpoints.load_newest(self.modules, ema_model=ema_model)
+            if path is None:
+                print(f"[rl4d] no checkpoint in {self.checkpoints.directory}; starting fresh", flush=True)
+                return False
+        else:
+            path = Path(path)
+            state = self.checkpoints.load(path, self.modules, ema_model=ema_model)
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
@@ -374,6 +446,15 @@ class Trainer:
         self.epoch = int(state["epoch"])
         self.step = int(state["step"])
         restore_rng_state(state["rng"])
-        log.info("resumed from %s at step %d", path, self.step)
+        self._elapsed_before = float(state.get("elapsed_s", 0.0))
+        self._eval_pending = bool(state.get("eval_pending", False))
+        self._drop_replayed_records()
+        print(f"[rl4d] resumed from {path} at step {self.step}", flush=True)
         return True
+
+    def _drop_replayed_records(self) -> None:
+        """Remove the JSONL records past the resumed step: the resumed run logs those steps again."""
+        if hasattr(self.logger, "drop_records_after"):
+            self.logger.drop_records_after(self.step)
+        drop_records_after(self.run_dir / "evals.jsonl", self.step - 1 if self._eval_pending else self.step)
 

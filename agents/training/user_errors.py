@@ -1,0 +1,52 @@
+"""Errors the user can fix (a bad flag, a wrong run dir, a damaged file), and the recipes' command-line wrapper.
+
+A recipe ends with ``if __name__ == "__main__": run_cli(main)``. Called that way, a :class:`UserError` (or an
+unknown task name from ``envs.tasks``) is printed as one ``error: ...`` line on stderr and the process exits with
+status 2, like a bad flag does; Ctrl-C exits with status 130 after the trainer said what it saved. Everything else
+is a bug and keeps its traceback. Called from Python (``main(argv)``), the exceptions propagate unchanged.
+"""
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+__all__ = ["ConfigError", "MissingInputError", "UserError", "is_user_error", "run_cli"]
+
+
+class UserError(Exception):
+    """A bad input the user can fix; its message says what is wrong and what to do."""
+
+
+class ConfigError(UserError, ValueError):
+    """A config value or combination that cannot work (unknown preset, no CUDA device, ...)."""
+
+
+class MissingInputError(UserError, FileNotFoundError):
+    """A file or folder named by the config does not exist."""
+
+
+def is_user_error(err: BaseException) -> bool:
+    """True for :class:`UserError` and the env registry's unknown-task error."""
+    from envs.tasks import UnknownTaskError
+
+    return isinstance(err, (UserError, UnknownTaskError))
+
+
+def _one_line(err: BaseException) -> str:
+    text = err.args[0] if isinstance(err, KeyError) and err.args else str(err)
+    return " ".join(str(text).split())
+
+
+def run_cli(main: Callable[..., Any], argv: Sequence[str] | None = None) -> Any:
+    """Run a recipe's ``main(argv)``; user errors -> one stderr line and exit 2, Ctrl-C -> exit 130."""
+    try:
+        return main(argv)
+    except KeyboardInterrupt:
+        print("[rl4d] interrupted", file=sys.stderr)
+        raise SystemExit(130) from None
+    except Exception as err:
+        if not is_user_error(err):
+            raise
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+        raise SystemExit(2) from None
