@@ -14,7 +14,9 @@ The observation after the action in row ``t`` is row ``t+1``: next observations 
 
 On disk (``<cache>/<task>/<key>/``): ``storage/`` is a TensorDict memory map written through a
 ``ReplayBuffer(LazyMemmapStorage)``; ``metadata.json`` holds the config, creation time, episode lengths, seeds,
-success statistics, a column manifest (file sizes) and a checksum of the small columns. The key is a hash of
+success statistics, a column manifest (file sizes) and a SHA-256 of every column, checked on every load (caches
+written before per-column checksums carry one over episode, step and action only, which is what they check). The
+key is a hash of
 everything that changes the data (task, env kwargs, episodes, seed, success rule, expert version); the same key
 is reused, never overwritten: a new collection is written to a temporary folder and renamed into place.
 
@@ -45,11 +47,14 @@ from envs.cache_files import (
     METADATA_FILE,  # noqa: F401 - re-exported: envs.demos.METADATA_FILE
     STORAGE_DIR,
     check_checksum,
+    check_column_checksums,
+    column_checksums,
     column_manifest,
     config_hash,
     open_storage,
     publish_folder,
     read_metadata,
+    remove_dead_temp_folders,
     temp_folder_for,
     tensors_sha256,
 )
@@ -179,11 +184,13 @@ def longest_success_run(success: torch.Tensor) -> int:
 
 
 def _checksum(data: TensorDictBase) -> str:
+    """The checksum of caches written before per-column checksums (kept so older rl4d versions still read)."""
     return tensors_sha256(data.get(key) for key in ("episode", "step", "action"))
 
 
 def _rebuild_hint(path: Path) -> str:
-    return f"rebuild it with collect_demos(..., rebuild=True) or delete {path}"
+    return (f"rebuild it with --data.rebuild True in the recipes (collect_demos(..., rebuild=True) in Python) or "
+            f"delete {path}")
 
 
 def _rl4d_version() -> str:
@@ -217,7 +224,9 @@ class DemoDataset:
             path, "demo", hint, FORMAT_VERSION, lambda m: (int(m["num_rows"]), m["columns"])
         )
         data = open_storage(path, columns, "demo", hint)[:num_rows]
-        if verify:
+        if verify and "column_checksums" in metadata:
+            check_column_checksums(path, data, metadata, "demo", hint)
+        elif verify:
             check_checksum(path, _checksum(data), metadata, "demo", hint)
         return cls(path, data, metadata)
 
@@ -411,14 +420,24 @@ def collect_demos(
             print(f"[rl4d] demos: reusing {superset} (the same episodes, recorded with more observations)")
         return DemoDataset.load(superset)
 
+    made_task_dir = not task_dir.exists()
     task_dir.mkdir(parents=True, exist_ok=True)
+    for stale in remove_dead_temp_folders(task_dir):
+        print(f"[rl4d] demos: removed {stale.name}, left by a collection that was killed")
     tmp = temp_folder_for(target)
     try:
         metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress)
         metadata["key"] = key
         publish_folder(tmp, target, metadata, DemoDataset.load)
+    except FileNotFoundError as err:
+        if tmp.exists():
+            raise
+        raise RuntimeError(f"the demo folder being written, {tmp}, was deleted during the collection (was the cache "
+                           f"{task_dir.parent} removed?); nothing was cached, run again") from err
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+        if made_task_dir and task_dir.is_dir() and not any(task_dir.iterdir()):
+            task_dir.rmdir()  # a failed first collection (e.g. an env that cannot be built) leaves no folder
     return DemoDataset.load(target)
 
 
@@ -524,6 +543,7 @@ def _collect_into(
         "kept_fraction": len(kept) / tried,
         "columns": columns,
         "checksum": _checksum(data[:num_rows]),
+        "column_checksums": column_checksums(data[:num_rows]),
     }
 
 

@@ -268,3 +268,34 @@ def test_execution_noise_labels_clean_actions_and_replays_exactly(state_demos, t
     torch.testing.assert_close(again.episode(0).get("action"), ep.get("action"))  # seeded per episode
     with pytest.raises(ValueError, match="action_noise"):
         collect_demos(TASK, 1, cache_dir=tmp_path, action_noise=-0.1)
+
+
+def test_every_column_is_checksummed(state_demos, tmp_path):
+    """An observation overwritten with 1e6 at the same file size (not only episode/step/action) is caught."""
+    path = _copy(state_demos, tmp_path)
+    meta = json.loads((path / "metadata.json").read_text())
+    assert set(meta["column_checksums"]) == set(meta["columns"])
+    pos_file = path / "storage" / "agent_pos.memmap"
+    size = pos_file.stat().st_size
+    pos_file.write_bytes(torch.full((size // 4,), 1e6, dtype=torch.float32).numpy().tobytes())
+    with pytest.raises(ValueError, match=r"column\(s\) \['agent_pos'\] do not match.*--data\.rebuild True"):
+        DemoDataset.load(path)
+    legacy = {k: v for k, v in meta.items() if k != "column_checksums"}  # a cache written before this check
+    (path / "metadata.json").write_text(json.dumps(legacy))
+    assert len(DemoDataset.load(path)) == len(state_demos)  # checked as before: episode, step and action
+
+
+def test_a_killed_collections_temp_folder_is_removed_and_failures_leave_no_folder(tmp_path):
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    task_dir = tmp_path / TASK.replace("/", "__")
+    stale = task_dir / f".tmp-0123456789abcdef-{child.pid}-deadbeef"
+    (stale / "storage").mkdir(parents=True)
+    live = task_dir / f".tmp-0123456789abcdef-{os.getpid()}-cafef00d"
+    live.mkdir()
+    collect_demos(TASK, 1, seed=3, env_kwargs={**STATE_KWARGS, "max_episode_steps": 65}, cache_dir=tmp_path,
+                  progress=False)
+    assert not stale.exists() and live.exists()
+    with pytest.raises(Exception, match="hammr"):
+        collect_demos("metaworld/hammr", 1, cache_dir=tmp_path / "other", progress=False)
+    assert not (tmp_path / "other" / "metaworld__hammr").exists()
