@@ -25,12 +25,15 @@ class DP3AdroitConfig(ImitationConfig):
 
 
 def quick() -> DP3AdroitConfig:
-    """CPU minutes: small UNet, 10 full-length demos (200 steps), 1500 steps at batch 64."""
+    """CPU, the same budget as DP4's main job: small UNet, the episode clock as an input, 10 full-length demos
+    (200 steps) with the expert's DART noise, 2000 steps at batch 32 on 2 threads, 20 episodes at steps 1000 and
+    2000. On hammer's validation episodes DP3 read 35 / 90 % (training seed 0) and 15 / 30 % (seed 1) there."""
     return DP3AdroitConfig(
-        model=DP3Config.quick(),
+        model=DP3Config.quick(clock_key="episode_progress"),
         data=DataConfig(num_demos=10),
-        train=TrainConfig(steps=1500, batch_size=64, warmup_steps=100, eval_every=500, checkpoint_every=500),
-        eval=EvalConfig(episodes=20, best_k=3),
+        train=TrainConfig(steps=2000, batch_size=32, warmup_steps=100, eval_every=1000, checkpoint_every=500,
+                          num_threads=2),
+        eval=EvalConfig(episodes=20, best_k=1),
     )
 
 

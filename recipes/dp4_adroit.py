@@ -1,6 +1,6 @@
 """Train and evaluate DP4 (DP3 + global voxel encoder + dynamic Gaussian world model loss) on an Adroit task.
 
-    python recipes/dp4_adroit.py                                     # quick preset, hammer, ~30 CPU minutes
+    python recipes/dp4_adroit.py                                     # quick preset, hammer, <= 30 min on 2 cores
     python recipes/dp4_adroit.py --task door --model.world_model rgbd   # an ablation (none|rgb|rgbd|rgbd_dynamics)
     python recipes/dp4_adroit.py --preset paper --train.device cuda --wandb.mode online
     python recipes/dp4_adroit.py --resume                            # continue a killed run
@@ -31,14 +31,16 @@ class DP4AdroitConfig(ImitationConfig):
 
 
 def quick() -> DP4AdroitConfig:
-    """CPU ~30 min: small UNet, 12^3 grid, 2 renders of 32 px per step, 10 demos, 1000 steps at batch 32
-    (dynamics from step 150), 10 eval episodes."""
+    """The main job, <= 30 min on 2 CPU cores: small UNet, 12^3 grid, 2 renders of 32 px per step, the episode
+    clock as an input, 10 demos with the expert's DART noise (hammer, door: 0.05), 2000 steps at batch 32 on 2
+    threads (dynamics from step 150), one evaluation of 20 episodes at the end. Sized on validation episodes
+    (docs/adroit_learning.md): DP4 on hammer read 55 % at step 1000 and 80 % at step 2000 there."""
     return DP4AdroitConfig(
-        model=DP4Config.quick(),
+        model=DP4Config.quick(clock_key="episode_progress"),
         data=DataConfig(num_demos=10),
-        train=TrainConfig(steps=1000, batch_size=32, lr=1e-4, warmup_steps=100, eval_every=1000,
-                          checkpoint_every=500, log_every=50),
-        eval=EvalConfig(episodes=10, best_k=1),
+        train=TrainConfig(steps=2000, batch_size=32, lr=1e-4, warmup_steps=100, eval_every=2000,
+                          checkpoint_every=500, log_every=50, num_threads=2),
+        eval=EvalConfig(episodes=20, best_k=1),
     )
 
 

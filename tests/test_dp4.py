@@ -208,6 +208,7 @@ def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
         "--data.num_demos", "2", "--data.image_size", "32", "32", "--data.num_points", "128",
         "--train.steps", "6", "--train.batch_size", "4", "--train.warmup_steps", "1", "--train.eval_every", "6",
         "--train.checkpoint_every", "6", "--train.log_every", "2", "--train.progress_bar", "False",
+        "--train.num_threads", "1",
         "--eval.episodes", "1", "--eval.max_steps", "12", "--eval.save_video", "False", "--eval.best_k", "1",
         "--model.down_dims", "32", "64", "--model.voxel_resolution", "8", "--model.render_size", "16", "16",
         "--model.render_subbatch", "2", "--model.dynamics_start_step", "3", "--wandb.mode", "disabled",
@@ -222,3 +223,5 @@ def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
     assert summary["timings"]["train_and_eval_s"] > 0
     metrics = (run_dir / "metrics.jsonl").read_text()
     assert "loss_gaussian_rgb" in metrics and "loss_dynamics_rgb" in metrics
+    config = json.loads((run_dir / "config.json").read_text())  # the main job's defaults: clock input, DART demos
+    assert config["model"]["clock_key"] == "episode_progress" and config["data"]["action_noise"] == 0.05

@@ -11,7 +11,7 @@ def _tiny_args(run_dir, task):
         "--task", task, "--run_dir", str(run_dir),
         "--data.num_demos", "2", "--data.image_size", "40", "40", "--data.num_points", "64",
         "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.eval_every", "0",
-        "--train.checkpoint_every", "2", "--train.progress_bar", "False",
+        "--train.checkpoint_every", "2", "--train.progress_bar", "False", "--train.num_threads", "1",
         "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "12", "--wandb.mode", "disabled",
     ]
 

@@ -1,9 +1,10 @@
-# Issue 5's Adroit comparison, DP column: door, hammer, pen x 3 seeds on one shared budget (10 expert
-# demos, full length; 1000 steps at batch 32; evaluations at steps 500 and 1000, 20 episodes each from eval seed
-# 100000). dp_, dp3_ and dp4_adroit_table.yaml pin the same budget, so the three agents see the same demos, steps
-# and evaluation episodes.
+# The Adroit comparison (issue 13), DP column: door, hammer, pen x 3 seeds on one shared budget (10 expert
+# demos, full length, with each expert's default DART noise: hammer and door 0.05, pen none; the episode clock as
+# an input; 2000 steps at batch 32; evaluations at steps 1000 and 2000, 20 episodes each from eval seed 100000).
+# dp_, dp3_ and dp4_adroit_table.yaml pin the same budget, so the three agents see the same demos, steps and
+# evaluation episodes. The older 1000-step table (no clock, clean demos) is docs/results/adroit_table_1000_steps.md.
 #   python recipes/sweep.py recipes/sweeps/dp_adroit_table.yaml --run-dir-flag ''   # -> runs/dp/adroit_<task>/seed<S>
-#   python recipes/results_table.py runs/dp*/adroit_*/seed* --best_k 1   # best of the two evaluations
+#   python recipes/results_table.py runs/dp*/adroit_*/seed* --best_k 1
 program: recipes/dp_metaworld.py
 method: grid
 metric:
@@ -17,14 +18,16 @@ parameters:
   train.seed:
     values: [0, 1, 2]
   train.steps:
-    value: 1000
+    value: 2000
   train.batch_size:
     value: 32
   train.eval_every:
-    value: 500
+    value: 1000
   eval.episodes:
     value: 20
   eval.best_k:
     value: 2
   data.stop_after_success:
     value: false
+  model.clock_key:
+    value: episode_progress
