@@ -171,7 +171,8 @@ def test_not_enough_successes_raises_with_counts(tmp_path):
             max_attempts=2,
             progress=False,
         )
-    assert not [p for p in (tmp_path / TASK.replace("/", "__")).iterdir()]  # nothing half-written
+    task_dir = tmp_path / TASK.replace("/", "__")
+    assert not task_dir.exists() or not list(task_dir.iterdir())  # nothing half-written
 
 
 def test_default_attempts_follow_the_experts_reliability(tmp_path, monkeypatch):
