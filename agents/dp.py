@@ -8,10 +8,11 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 from agents.diffusion_policy import DiffusionPolicy
-from agents.dp3 import clock_keys, obs_shapes, state_encoders
+from agents.dp3 import obs_shapes, state_encoders
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
+from encoders.clock import clock_keys
 from encoders.image import ImageEncoder
 from encoders.observation import ObservationEncoder
 

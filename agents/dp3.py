@@ -6,7 +6,7 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
     from agents.losses.diffusion_loss import DiffusionLoss
     from agents.networks.conditional_unet1d import ConditionalUnet1D
     from agents.normalizer import MinMaxNormalizer
-    from encoders.clock import ClockEncoder
+    from encoders.clock import ClockEncoder, clock_keys
 from encoders.observation import ObservationEncoder
     from encoders.point_cloud import PointCloudEncoder
     from encoders.state import StateEncoder
@@ -31,7 +31,7 @@ from agents.diffusion_policy import DiffusionPolicy
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
-from encoders.clock import ClockEncoder
+from encoders.clock import ClockEncoder, clock_keys
 from encoders.observation import ObservationEncoder
 from encoders.point_cloud import PointCloudEncoder
 from encoders.state import StateEncoder
@@ -108,11 +108,6 @@ def state_encoders(cfg, state_dim: int) -> dict:
     if cfg.clock_key is not None:
         encoders[cfg.clock_key] = ClockEncoder()
     return encoders
-
-
-def clock_keys(cfg) -> tuple[str, ...]:
-    """``(cfg.clock_key,)`` when the agent reads the episode clock, else ``()`` (for a recipe's demo keys)."""
-    return () if getattr(cfg, "clock_key", None) is None else (cfg.clock_key,)
 
 
 def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,

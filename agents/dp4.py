@@ -27,12 +27,13 @@ from typing import Literal
 import torch
 
 from agents.diffusion_policy import DiffusionPolicy
-from agents.dp3 import DP3Config, clock_keys, obs_shapes, state_encoders
+from agents.dp3 import DP3Config, obs_shapes, state_encoders
 from agents.imitation import AgentParts
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import make_unet_diffusion_policy
+from encoders.clock import clock_keys
 from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
 from encoders.point_cloud import PointCloudEncoder
 from world_models.deformation import DeformationMLP

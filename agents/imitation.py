@@ -37,6 +37,7 @@ from agents.training import (
     seed_everything,
 )
 from agents.training.run_dir import claim_run_dir
+from encoders.clock import clock_keys
 
 __all__ = [
     "AgentParts", "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
@@ -186,8 +187,7 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
                  ) -> dict[str, Any]:
     apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
     cfg = with_default_action_noise(cfg)
-    clock_key = getattr(cfg.model, "clock_key", None)
-    data_keys = tuple(dict.fromkeys([*data_keys, *([clock_key] if clock_key else [])]))
+    data_keys = tuple(dict.fromkeys([*data_keys, *clock_keys(cfg.model)]))
     from envs import make_env
     from envs.demos import collect_demos
 

@@ -32,3 +32,10 @@ class ClockEncoder(nn.Module):
         t = progress.float()
         angles = t * self.freqs
         return self.proj(torch.cat([t, angles.sin(), angles.cos()], dim=-1))
+
+
+def clock_keys(cfg) -> tuple[str, ...]:
+    """``(cfg.clock_key,)`` when a model config reads the episode clock, else ``()`` (configs without the field
+    included): the extra observation key its encoder and its demos need."""
+    key = getattr(cfg, "clock_key", None)
+    return () if key is None else (key,)
