@@ -1,6 +1,7 @@
 # The Adroit comparison (issue 13), DP column: door, hammer, pen x 3 seeds on one shared budget (10 expert
 # demos, full length, with each expert's default DART noise: hammer and door 0.05, pen none; the episode clock as
-# an input; 2000 steps at batch 32; evaluations at steps 1000 and 2000, 20 episodes each from eval seed 100000).
+# an input; 2000 steps at batch 32; one evaluation at the final step, 20 episodes from eval seed 100000,
+# without videos: a mid-run evaluation costs ~4 min of a ~30 min run on this CPU).
 # dp_, dp3_ and dp4_adroit_table.yaml pin the same budget, so the three agents see the same demos, steps and
 # evaluation episodes. The older 1000-step table (no clock, clean demos) is docs/results/adroit_table_1000_steps.md.
 #   python recipes/sweep.py recipes/sweeps/dp_adroit_table.yaml --run-dir-flag ''   # -> runs/dp/adroit_<task>/seed<S>
@@ -22,11 +23,13 @@ parameters:
   train.batch_size:
     value: 32
   train.eval_every:
-    value: 1000
+    value: 2000
   eval.episodes:
     value: 20
   eval.best_k:
-    value: 2
+    value: 1
+  eval.save_video:
+    value: false
   data.stop_after_success:
     value: false
   model.clock_key:
