@@ -7,7 +7,10 @@
              (reset at the start of the wave)  ->  each copy's episode = its frames up to its first ``done``
 
 so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Per episode:
-``success`` at its last step (``success_rate``), at any step (``success_rate_any``), return and length. The
+``success`` (``success_rate``): with ``cfg.end_at_success`` (default) the episode ends at its first success
+frame, so this counts episodes that reach the goal; otherwise success at its last step. Also recorded: success at
+any step (``success_rate_any``), at the env episode's last step (``success_rate_last_step``), return and length
+(up to the success frame when the episode ended there). The
 seeding depends only on (cfg.seed, episodes), never on the policy or the number of workers, so every agent
 evaluated with the same seed and episode count meets the same initial states. One GIF of the first episode is
 saved per evaluation from ``pixels`` (``[H, W, 3]``, or ``[V, H, W, 3]`` tiled side by side) when the env
@@ -184,9 +187,10 @@ class Evaluator:
                     rollout = rollout.unsqueeze(0)
                 ends = self._episode_ends(rollout)
                 for j in range(n):
-                    episodes.append(self._episode_record(rollout[j], ends[j], wave, j, wave_seed))
+                    episodes.append(self._episode_record(rollout[j], ends[j], wave, j, wave_seed,
+                                                         end_at_success=cfg.end_at_success))
                 if wave == 0 and cfg.save_video and self.out_dir is not None:
-                    video = self._save_first_video(rollout[0], ends[0], step)
+                    video = self._save_first_video(rollout[0], episodes[-n]["length"] - 1, step)
         finally:
             collector.shutdown(close_env=False)
             del collector
@@ -194,6 +198,7 @@ class Evaluator:
         result = {
             "success_rate": float(np.mean([e["success"] for e in episodes])),
             "success_rate_any": float(np.mean([e["success_any"] for e in episodes])),
+            "success_rate_last_step": float(np.mean([e["success_last_step"] for e in episodes])),
             "return_mean": float(np.mean([e["return"] for e in episodes])),
             "episode_length_mean": float(np.mean([e["length"] for e in episodes])),
             "episodes": len(episodes),
@@ -219,16 +224,26 @@ class Evaluator:
         return ends
 
     @staticmethod
-    def _episode_record(traj: TensorDictBase, end: int, wave: int, copy: int, wave_seed: int) -> dict[str, Any]:
+    def _episode_record(traj: TensorDictBase, end: int, wave: int, copy: int, wave_seed: int,
+                        end_at_success: bool = True) -> dict[str, Any]:
+        """One episode's outcome; with ``end_at_success`` the episode is cut at its first success frame.
+
+        ``success`` is the episode's outcome under the config's definition; ``success_any`` (at some step) and
+        ``success_last_step`` (at the env episode's last step, ignoring ``end_at_success``) are kept beside it.
+        """
         key = ("next", "success")
         if key not in traj.keys(include_nested=True):
             raise KeyError("the env's steps carry no 'success' entry; evaluation needs success bool[1] per step "
                            f"(keys: {sorted(map(str, traj.keys(include_nested=True)))})")
         success = traj.get(key)[: end + 1].reshape(-1)
+        last_step = bool(success[-1])
+        hits = torch.nonzero(success).flatten()
+        if end_at_success and len(hits):
+            end = int(hits[0])
         reward = traj.get(("next", "reward"))[: end + 1]
         return {
             "wave": wave, "copy": copy, "wave_seed": wave_seed, "seed": wave_seed + copy,
-            "success": bool(success[-1]), "success_any": bool(success.any()),
+            "success": bool(success[end]), "success_any": bool(len(hits)), "success_last_step": last_step,
             "return": float(reward.sum()), "length": end + 1,
         }
 

@@ -39,7 +39,8 @@ def test_evaluator_success_rates_video_and_json(tmp_path):
     with Evaluator(_factory(), cfg, out_dir=tmp_path) as ev:
         res = ev(_policy(0.0), step=7)
     assert 0.0 <= res["success_rate"] <= 1.0 and 0.0 <= res["success_rate_any"] <= 1.0
-    assert res["success_rate"] <= res["success_rate_any"]
+    assert res["success_rate"] == res["success_rate_any"]  # episodes end at success (eval.end_at_success)
+    assert res["success_rate_last_step"] <= res["success_rate_any"]
     assert res["episodes"] == 4 and len(res["per_episode"]) == 4
     assert 0.0 < res["seconds_per_episode"] < 60.0  # two waves of two 12-step episodes
     assert all(e["length"] == 12 for e in res["per_episode"])
@@ -52,6 +53,22 @@ def test_evaluator_success_rates_video_and_json(tmp_path):
     assert saved["step"] == 7 and saved["success_rate"] == res["success_rate"]
 
 
+@pytest.mark.parametrize("end_at_success", [True, False])
+def test_an_episode_that_succeeds_and_undoes_it_counts_by_the_configured_definition(end_at_success):
+    """Success at frames 3-4, lost again by frame 7 (as MetaWorld's scripted policies often do)."""
+    from tensordict import TensorDict
+
+    success = torch.tensor([0, 0, 0, 1, 1, 0, 0, 0], dtype=torch.bool).unsqueeze(-1)
+    traj = TensorDict({"next": {"success": success, "reward": torch.ones(8, 1),
+                                "done": torch.zeros(8, 1, dtype=torch.bool)}}, batch_size=[8])
+    rec = Evaluator._episode_record(traj, end=7, wave=0, copy=1, wave_seed=50, end_at_success=end_at_success)
+    assert rec["seed"] == 51 and rec["success_any"] and not rec["success_last_step"]
+    if end_at_success:
+        assert rec["success"] and rec["length"] == 4 and rec["return"] == 4.0  # cut at the first success
+    else:
+        assert not rec["success"] and rec["length"] == 8 and rec["return"] == 8.0
+
+
 def test_episodes_are_the_same_for_different_policies(tmp_path):
     """Episode seeds depend only on the eval seeds, not on what the policy did in earlier waves."""
     cfg = EvalConfig(episodes=2, n_envs=1, max_steps=5, save_video=False)
@@ -61,9 +78,9 @@ def test_episodes_are_the_same_for_different_policies(tmp_path):
             firsts = []
             orig = ev._episode_record
 
-            def record(traj, end, wave, copy, seed, _orig=orig, _firsts=firsts):
+            def record(traj, end, wave, copy, seed, _orig=orig, _firsts=firsts, **kw):
                 _firsts.append(get_sim(ev.env.base_env._envs[0]).episode_seed)  # what the simulator was reset with
-                return _orig(traj, end, wave, copy, seed)
+                return _orig(traj, end, wave, copy, seed, **kw)
 
             ev._episode_record = record
             ev(_policy(scale))
@@ -84,10 +101,10 @@ def test_episode_i_runs_from_seed_plus_i_whatever_n_envs():
             starts = []
             orig = ev._episode_record
 
-            def record(traj, end, wave, copy, seed, _orig=orig, _starts=starts, _ev=ev):
+            def record(traj, end, wave, copy, seed, _orig=orig, _starts=starts, _ev=ev, **kw):
                 sim = get_sim(_ev.env.base_env._envs[copy])  # no copy finished its episode: still its first
                 _starts.append((sim.episode_seed, traj.get("pixels")[0].clone()))
-                return _orig(traj, end, wave, copy, seed)
+                return _orig(traj, end, wave, copy, seed, **kw)
 
             ev._episode_record = record
             res = ev(_policy(0.0))
@@ -112,9 +129,9 @@ def test_parallel_workers_see_the_single_envs_episodes():
             frames = []
             orig = ev._episode_record
 
-            def record(traj, end, wave, copy, seed, _orig=orig, _frames=frames):
+            def record(traj, end, wave, copy, seed, _orig=orig, _frames=frames, **kw):
                 _frames.append(traj.get("pixels")[0].clone())
-                return _orig(traj, end, wave, copy, seed)
+                return _orig(traj, end, wave, copy, seed, **kw)
 
             ev._episode_record = record
             ev(_policy(0.0))

@@ -184,6 +184,11 @@ class EvalConfig:
     """evaluate under a camera orbited by this azimuth (degrees); 0 = the training camera."""
     seed: int = _runtime(100_000)
     """base seed of the evaluation episodes (kept far from training seeds)."""
+    end_at_success: bool = _runtime(True)
+    """an episode ends at its first success, so ``success_rate`` counts the episodes that reach the goal within
+    ``max_steps`` (DP3's MetaWorld count). One definition for every suite: MetaWorld's own scripted policies often
+    succeed and then undo it (docs/data.md), so success at the last step is no measure there. False: success at
+    the last of ``max_steps`` steps (DP3's Adroit count); ``success_rate_last_step`` is recorded either way."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps"):

@@ -35,7 +35,7 @@ class Rehearsal(Controller):
     """Wraps ``inner``: up to ``attempts`` private rehearsals of ``episode_steps`` steps, then exact playback.
 
     ``keep(success_flags)`` decides whether a rehearsal is played back, from its per-step ``success`` flags
-    (default: success at the last step, the evaluation's criterion).
+    (default: success at the last step, the stricter of the evaluation's two criteria, see ``EvalConfig.end_at_success``).
     """
 
     def __init__(self, inner: Controller, episode_steps: int, attempts: int = 3,
