@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -143,7 +143,7 @@ def compare_agents(runs: Sequence[RunEpisodes], agent_a: str, agent_b: str, n_bo
 
 def comparison_table(rows: Sequence[Mapping], agent_a: str, agent_b: str) -> str:
     """Markdown table of :func:`compare_agents` rows (rates in percent)."""
-    pct = int(round(100 * rows[0]["ci"])) if rows else 95
+    pct = round(100 * rows[0]["ci"]) if rows else 95
     header = ["task", f"{agent_a} runs", f"{agent_b} runs", "episodes", f"{agent_a} (%)", f"{agent_b} (%)",
               f"{agent_a} - {agent_b} (points)", f"{pct} % bootstrap interval", "P(diff <= 0)"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.bootstrap import compare_agents, comparison_table, final_episodes  # noqa: E402
+from agents.bootstrap import compare_agents, comparison_table, final_episodes
 
 
 def main(argv: list[str] | None = None) -> int:
