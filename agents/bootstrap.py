@@ -12,9 +12,9 @@ Per-episode outcomes come from each run's final evaluation record ``eval/eval_st
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
 
