@@ -71,6 +71,10 @@ class DataConfig:
     ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
     rebuild: bool = field(default=False, metadata={"fingerprint": False})
     """collect the demos again, replacing a cached copy (e.g. one reported as damaged)."""
+    source: str = "expert"
+    """where the demos come from: ``expert`` (the task's rl4d expert, collected and cached) or ``zarr:PATH`` (a
+    DP3 / Diffusion Policy zarr replay buffer, imported once: ``envs/zarr_demos.py``; num_demos, demo_seed and
+    action_noise then do not apply, the point count and image size must match the file)."""
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(s) for s in self.image_size)
@@ -84,6 +88,9 @@ class DataConfig:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
         if self.action_noise is not None and not self.action_noise >= 0:
             raise ValueError(f"data.action_noise must be >= 0, got {self.action_noise}")
+        from envs.zarr_demos import zarr_source_path
+
+        zarr_source_path(self.source)  # ValueError for anything but expert / zarr:PATH (the file is read at run time)
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
             raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
 
@@ -158,6 +165,37 @@ def env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, A
     return kwargs
 
 
+def _imported_demos(cfg: ImitationConfig, data_keys: Sequence[str]):
+    """``--data.source zarr:PATH``: the imported buffer, checked against what the run's env will evaluate with."""
+    from agents.training.user_errors import ConfigError, MissingInputError
+    from envs import make_env
+    from envs.tasks import get_task
+    from envs.zarr_demos import import_zarr, zarr_source_path
+
+    try:
+        demos = import_zarr(zarr_source_path(cfg.data.source), cfg.task, required=tuple(data_keys),
+                            max_episode_steps=get_task(cfg.task).max_episode_steps)
+    except FileNotFoundError as err:
+        raise MissingInputError(f"data.source: {err}") from err
+    except (KeyError, ValueError) as err:
+        raise ConfigError(f"data.source: {err.args[0] if err.args else err}") from err
+    env = make_env(cfg.task, **env_kwargs(cfg, _env_observations(data_keys, with_pixels=False)))
+    try:
+        spec = env.observation_spec
+        for key in data_keys:
+            have, want = tuple(demos.data[key].shape[1:]), tuple(spec[key].shape)
+            if have != want:
+                raise ConfigError(f"data.source: {key!r} is {have} per frame in {cfg.data.source}, but the run's env "
+                                 f"gives {want} (match --data.num_points / --data.image_size to the file)")
+        action_dim = int(env.action_spec.shape[-1])
+    finally:
+        env.close()
+    if int(demos.data["action"].shape[-1]) != action_dim:
+        raise ConfigError(f"data.source: actions are {int(demos.data['action'].shape[-1])}-D in {cfg.data.source}, "
+                         f"{cfg.task} takes {action_dim}-D actions")
+    return demos
+
+
 def run_imitation(
     cfg: ImitationConfig,
     build_agent: Callable[[Any, dict[str, tuple[int, ...]], int], AgentParts],
@@ -199,11 +237,14 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     # 1. demonstrations (cached by task, observations, sizes, episodes and seed)
     t0 = time.perf_counter()
     demo_obs = _env_observations(data_keys, with_pixels=False)
-    demos = collect_demos(
-        cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
-        min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
-        max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise, rebuild=cfg.data.rebuild,
-    )
+    if cfg.data.source == "expert":
+        demos = collect_demos(
+            cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
+            min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
+            max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise, rebuild=cfg.data.rebuild,
+        )
+    else:
+        demos = _imported_demos(cfg, data_keys)
     timings["demos_s"] = time.perf_counter() - t0
 
     # 2. agent, normalisers fitted on the demonstrations
