@@ -46,12 +46,15 @@ def test_checkpoint_contents_and_keep_last_k(tmp_path):
     trainer.fit()
     ckpts = trainer.checkpoints.checkpoints()
     assert [p.name for p in ckpts] == ["step_00000025", "step_00000030"]
-    last = ckpts[-1]
-    assert {f.name for f in last.iterdir()} == {"weights.safetensors", "ema.safetensors", "state.pt", "meta.json"}
+    older, last = ckpts
+    files = {"weights.safetensors", "ema.safetensors", "state.pt", "meta.json"}
+    assert {f.name for f in last.iterdir()} == files | {"optimizer.pt"}
+    assert {f.name for f in older.iterdir()} == files  # only the newest keeps the optimizer state
     meta = read_checkpoint_meta(last)
     assert meta["agent"] == "toy" and meta["step"] == 30 and len(meta["fingerprint"]) == 16
     state = torch.load(last / "state.pt", weights_only=True)
-    assert set(state) >= {"optimizer", "scheduler", "rng", "batches", "ema", "step"}
+    assert set(state) >= {"scheduler", "rng", "batches", "ema", "step"} and "optimizer" not in state
+    assert set(torch.load(last / "optimizer.pt", weights_only=True)) == {"state", "param_groups"}
     assert state["batches"]["index"] == 30
     weights = load_file(last / "weights.safetensors")
     assert any(k.startswith("model.") or k.startswith("loss.model.") for k in weights)
@@ -215,6 +218,82 @@ def test_temp_dirs_of_a_live_writer_are_kept(tmp_path):
     dead.mkdir()
     _trainer(tmp_path / "r")
     assert live.exists() and not dead.exists()
+
+
+def test_a_fallback_without_optimizer_state_resumes_with_fresh_moments_and_says_so(tmp_path, capsys):
+    _trainer(tmp_path / "r", steps=10, checkpoint_every=5).fit()
+    ck = tmp_path / "r" / "checkpoints"
+    assert not (ck / "step_00000005" / "optimizer.pt").exists() and (ck / "step_00000010" / "optimizer.pt").exists()
+    _truncate(ck / "step_00000010" / "weights.safetensors")
+    resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5, resume=True)
+    assert resumed.fit()["step"] == 10
+    err = capsys.readouterr().err
+    assert "skipping damaged checkpoint step_00000010" in err
+    assert "step_00000005 keeps no optimizer state" in err and "fresh AdamW moments" in err
+    assert (ck / "step_00000010" / "optimizer.pt").exists() and not (ck / "step_00000005" / "optimizer.pt").exists()
+
+
+def test_nan_in_the_optimizer_state_is_refused_naming_the_file_and_resume_falls_back(tmp_path, capsys):
+    from agents.training import CheckpointCorruptError
+
+    _trainer(tmp_path / "r", steps=10, checkpoint_every=5).fit()
+    file = tmp_path / "r" / "checkpoints" / "step_00000010" / "optimizer.pt"
+    optimizer = torch.load(file, weights_only=True)
+    optimizer["state"][0]["exp_avg"][0] = float("inf")
+    torch.save(optimizer, file)
+    victim = _trainer(tmp_path / "r", steps=10, checkpoint_every=5)
+    with pytest.raises(CheckpointCorruptError, match=r"optimizer\.pt holds NaN/Inf values .*'state\.0\.exp_avg'"):
+        victim.checkpoints.load(file.parent, victim.modules, ema_model=victim.ema.model)
+    assert victim.resume() and victim.step == 5
+    assert "skipping damaged checkpoint step_00000010" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("which, file", [("ema", "ema.safetensors"), ("model", "weights.safetensors")])
+def test_inference_loading_refuses_nan_or_inf_weights_naming_the_file(tmp_path, which, file):
+    from safetensors.torch import save_file
+
+    from agents.training import CheckpointCorruptError
+
+    _trainer(tmp_path / "r", steps=5, checkpoint_every=5).fit()
+    path = tmp_path / "r" / "checkpoints" / "step_00000005" / file
+    tensors = load_file(path)
+    name = min(k for k in tensors if tensors[k].is_floating_point())
+    tensors[name].view(-1)[0] = float("inf") if which == "ema" else float("nan")
+    save_file(tensors, path)
+    with pytest.raises(CheckpointCorruptError, match=rf"{re.escape(str(path))} holds NaN/Inf values"):
+        load_weights(tmp_path / "r", ToyModel(), which=which)
+
+
+@pytest.mark.parametrize("writer", ["torch.save", "safetensors"])
+def test_a_full_disk_while_checkpointing_leaves_the_previous_checkpoint_and_says_so(tmp_path, monkeypatch, writer):
+    import errno
+
+    import safetensors.torch
+
+    from agents.training.checkpoint import CheckpointWriteError
+    from agents.training.user_errors import is_run_failure
+
+    real = torch.save if writer == "torch.save" else safetensors.torch.save_model
+
+    def full_disk(obj, f, *args, **kwargs):  # fails (after writing a torn file) inside the step-10 checkpoint
+        if "step_00000010" not in str(f):
+            return real(obj, f, *args, **kwargs)
+        Path(f).write_bytes(b"\0" * 64)
+        if writer == "torch.save":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        raise safetensors.SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(*((torch, "save") if writer == "torch.save" else (safetensors.torch, "save_model")),
+                        full_disk)
+    with pytest.raises(CheckpointWriteError, match=r"step_00000010 .*\(the disk is full\); nothing of it was kept, "
+                                                   r"the newest checkpoint on disk, step_00000005, is intact") as e:
+        _trainer(tmp_path / "r", steps=10, checkpoint_every=5).fit()
+    assert is_run_failure(e.value)  # run_cli: one line, exit 1
+    ck = tmp_path / "r" / "checkpoints"
+    assert sorted(p.name for p in ck.iterdir()) == ["step_00000005"]  # no temp folder, no torn file
+    monkeypatch.undo()
+    resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5, resume=True)
+    assert resumed.fit()["step"] == 10 and (ck / "step_00000010" / "optimizer.pt").exists()
 
 
 # ------------------------------------------------------------------------------------------- resumed records

@@ -4,19 +4,24 @@ Layout of ``<run_dir>/checkpoints/step_00001000/``::
 
     weights.safetensors   every trained module (safetensors ``save_model``: shared tensors stored once)
     ema.safetensors       the EMA copy of the policy model (when EMA is on)
-    state.pt              optimiser, LR scheduler, grad scaler, EMA counter, RNG states (python, numpy, torch,
-                          cuda), batch-source state, step - loaded with ``torch.load(weights_only=True)``
+    state.pt              LR scheduler, grad scaler, EMA counter, RNG states (python, numpy, torch, cuda),
+                          batch-source state, step - loaded with ``torch.load(weights_only=True)``
+    optimizer.pt          the optimiser state (AdamW moments: twice the weights' size), newest checkpoint only
     meta.json             agent name, step, config fingerprint, fingerprinted fields, full resolved config
 
 A checkpoint is written into a hidden temp directory and renamed into place with ``os.replace``, so a process
 killed at any moment leaves either the previous checkpoints or the new complete one, never a partial one. Only
-the newest ``keep`` checkpoints are kept.
+the newest ``keep`` checkpoints are kept, and only the newest keeps ``optimizer.pt``: a resume uses the newest
+intact checkpoint, so the older ones are fallbacks (and weights for inference) at half the size. A write that
+fails (a full disk) removes its temp directory and raises :class:`CheckpointWriteError`, naming the newest
+checkpoint on disk, which is untouched.
 
 Loading checks the agent name and the config fingerprint first and raises :class:`CheckpointMismatchError`
 naming what differs (e.g. ``train.lr: 0.0001 in checkpoint, 0.0003 now``) before touching any weights. Then every
-file is read and checked (readable, complete, finite weights) before any module is changed: a damaged file raises
+file is read and checked (readable, complete, finite tensors) before any module is changed: a damaged file raises
 :class:`CheckpointCorruptError` naming it, and :meth:`CheckpointManager.load_newest` falls back to the newest
-intact checkpoint, saying which it skipped and why.
+intact checkpoint, saying which it skipped and why. A fallback has no optimiser state; the trainer then resumes
+with fresh AdamW moments and says so (``Trainer.resume``).
 """
 from __future__ import annotations
 
@@ -36,13 +41,14 @@ import torch
 from torch import nn
 
 from agents.training.config import config_fingerprint, config_to_dict, fingerprint_items
-from agents.training.user_errors import UserError
+from agents.training.user_errors import RunFailure, UserError, is_disk_full
 from envs.cache_files import remove_dead_temp_folders
 
 __all__ = [
     "CheckpointCorruptError",
     "CheckpointManager",
     "CheckpointMismatchError",
+    "CheckpointWriteError",
     "NoCheckpointError",
     "capture_rng_state",
     "load_weights",
@@ -51,6 +57,7 @@ __all__ = [
 ]
 
 _STEP_DIR = re.compile(r"^step_(\d{8,})$")
+OPTIMIZER_FILE = "optimizer.pt"  # the ``optimizer`` entry of a saved state, kept in the newest checkpoint only
 
 
 class CheckpointMismatchError(UserError, ValueError):
@@ -63,6 +70,10 @@ class CheckpointCorruptError(UserError, ValueError):
 
 class NoCheckpointError(UserError, FileNotFoundError):
     """A resume was asked for but the run dir holds no checkpoint."""
+
+
+class CheckpointWriteError(RunFailure):
+    """A checkpoint could not be written (e.g. the disk is full); nothing of it was kept, older ones are intact."""
 
 
 def _read_file(file: Path, reader):
@@ -81,11 +92,33 @@ def read_tensors(file: Path) -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
     tensors = _read_file(Path(file), lambda f: load_file(str(f)))
+    _check_finite(file, tensors)
+    return tensors
+
+
+def read_state(file: Path, map_location: str | torch.device = "cpu") -> Any:
+    """A ``.pt`` file of the checkpoint (``weights_only=True``), refusing a damaged file or NaN/Inf tensors."""
+    state = _read_file(Path(file), lambda f: torch.load(f, map_location=map_location, weights_only=True))
+    _check_finite(file, _tensor_leaves(state))
+    return state
+
+
+def _tensor_leaves(obj: Any, prefix: str = "") -> dict[str, torch.Tensor]:
+    """``{dotted path: tensor}`` of every tensor inside nested dicts / lists / tuples."""
+    if isinstance(obj, torch.Tensor):
+        return {prefix or "<root>": obj}
+    items = obj.items() if isinstance(obj, Mapping) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    out: dict[str, torch.Tensor] = {}
+    for key, value in items:
+        out.update(_tensor_leaves(value, f"{prefix}.{key}" if prefix else str(key)))
+    return out
+
+
+def _check_finite(file: Path, tensors: Mapping[str, torch.Tensor]) -> None:
     bad = [k for k, t in tensors.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
     if bad:
         raise CheckpointCorruptError(
             f"checkpoint file {file} holds NaN/Inf values in {len(bad)} tensor(s), e.g. {sorted(bad)[:3]}")
-    return tensors
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -128,6 +161,17 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
 # ---------------------------------------------------------------------------------------------------------------
 # Manager
 # ---------------------------------------------------------------------------------------------------------------
+
+def _is_write_error(err: BaseException) -> bool:
+    """An ``OSError``, or safetensors' error for one (its writer is Rust: ``SafetensorError: ... os error 28``)."""
+    from safetensors import SafetensorError
+
+    return isinstance(err, (OSError, SafetensorError))
+
+
+def _is_disk_full(err: BaseException) -> bool:
+    return is_disk_full(err) or "os error 28" in str(err) or "No space left" in str(err)
+
 
 def _fsync_dir(path: Path) -> None:
     try:
@@ -198,19 +242,45 @@ class CheckpointManager:
     # -- saving -------------------------------------------------------------------------------------------------
     def save(self, step: int, modules: nn.Module, state: Mapping[str, Any], ema_model: nn.Module | None = None,
              extra_meta: Mapping[str, Any] | None = None) -> Path:
-        """Write checkpoint ``step`` atomically and prune old ones; returns its directory."""
+        """Write checkpoint ``step`` atomically, prune old ones and drop the optimiser state of the others (the
+        ``optimizer`` entry of ``state`` goes to ``optimizer.pt``); returns its directory. A failed write (a full
+        disk) leaves no trace and raises :class:`CheckpointWriteError`."""
+        final = self.directory / f"step_{step:08d}"
+        tmp = self.directory / f".tmp-{final.name}-{os.getpid()}"
+        try:
+            self._write(tmp, final, step, modules, state, ema_model, extra_meta)
+        except BaseException as err:
+            shutil.rmtree(tmp, ignore_errors=True)
+            if not _is_write_error(err):
+                raise
+            latest = self.latest()
+            full = _is_disk_full(err)
+            what = "the disk is full" if full else f"{type(err).__name__}: {' '.join(str(err).split())}"
+            raise CheckpointWriteError(
+                f"could not write checkpoint {final.name} in {self.directory} ({what}); nothing of it was kept, "
+                + (f"the newest checkpoint on disk, {latest.name}, is intact" if latest is not None
+                   else "and there is no earlier checkpoint")
+                + f". {'Free some space' if full else 'Fix that'}, then resume with --resume") from err
+        self._prune()
+        self._drop_optimizer_states(keep=final)
+        return final
+
+    def _write(self, tmp: Path, final: Path, step: int, modules: nn.Module, state: Mapping[str, Any],
+               ema_model: nn.Module | None, extra_meta: Mapping[str, Any] | None) -> None:
         from safetensors.torch import save_model
 
         self.directory.mkdir(parents=True, exist_ok=True)
-        final = self.directory / f"step_{step:08d}"
-        tmp = self.directory / f".tmp-{final.name}-{os.getpid()}"
         if tmp.exists():
             shutil.rmtree(tmp)
         tmp.mkdir()
         save_model(modules, str(tmp / "weights.safetensors"))
         if ema_model is not None:
             save_model(ema_model, str(tmp / "ema.safetensors"))
-        torch.save(dict(state, step=step), tmp / "state.pt")
+        state = dict(state, step=step)
+        optimizer = state.pop("optimizer", None)
+        torch.save(state, tmp / "state.pt")
+        if optimizer is not None:
+            torch.save(optimizer, tmp / OPTIMIZER_FILE)
         meta = {
             "agent": self.agent,
             "step": step,
@@ -235,12 +305,16 @@ class CheckpointManager:
         else:
             os.replace(tmp, final)
         _fsync_dir(self.directory)
-        self._prune()
-        return final
 
     def _prune(self) -> None:
         for old in self.checkpoints()[: -self.keep]:
             shutil.rmtree(old, ignore_errors=True)
+
+    def _drop_optimizer_states(self, keep: Path) -> None:
+        """Delete ``optimizer.pt`` of every checkpoint but ``keep`` (the one just written, which a resume uses)."""
+        for path in self.checkpoints():
+            if path != keep:
+                (path / OPTIMIZER_FILE).unlink(missing_ok=True)
 
     # -- loading ------------------------------------------------------------------------------------------------
     def verify(self, path: str | Path) -> dict[str, Any]:
@@ -265,7 +339,8 @@ class CheckpointManager:
     def load(self, path: str | Path, modules: nn.Module, ema_model: nn.Module | None = None,
              map_location: str | torch.device = "cpu") -> dict[str, Any]:
         """Verify, read and check every file, then load weights into ``modules`` (and ``ema_model``) and return the
-        ``state.pt`` dict. A damaged file raises :class:`CheckpointCorruptError` before any module is changed."""
+        ``state.pt`` dict, with ``optimizer`` from ``optimizer.pt`` when the checkpoint kept it (absent otherwise).
+        A damaged file raises :class:`CheckpointCorruptError` before any module is changed."""
         from safetensors.torch import load_model
 
         path = Path(path)
@@ -275,8 +350,9 @@ class CheckpointManager:
         files = [path / "weights.safetensors"] + ([path / "ema.safetensors"] if ema_model is not None else [])
         for file in files:
             read_tensors(file)  # the check; safetensors' load_model below restores tensors shared by several names
-        state = _read_file(path / "state.pt",
-                           lambda f: torch.load(f, map_location=map_location, weights_only=True))
+        state = read_state(path / "state.pt", map_location)
+        if (path / OPTIMIZER_FILE).exists():  # checkpoints of older rl4d versions keep it inside state.pt
+            state["optimizer"] = read_state(path / OPTIMIZER_FILE, map_location)
         load_model(modules, str(files[0]), strict=True)
         if ema_model is not None:
             load_model(ema_model, str(files[1]), strict=True)

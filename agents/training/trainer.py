@@ -418,7 +418,12 @@ class Trainer:
 
     def resume(self, path: str | Path | None = None) -> bool:
         """Load the given checkpoint, or the newest intact one (damaged ones are skipped and reported); returns
-        False when there is none. Records past its step are dropped from the run's JSONL files."""
+        False when there is none. Records past its step are dropped from the run's JSONL files.
+
+        Only the newest checkpoint keeps the optimiser state (``checkpoint.py``). Resuming from an older one (the
+        newer ones were damaged) goes on with fresh AdamW moments rather than refusing: the weights, EMA, LR
+        schedule, RNG and batch position are restored, only the moment estimates restart (as after a warm
+        restart), and a warning says the run is then no longer bitwise equal to an uninterrupted one."""
         ema_model = self.ema.model if self.ema else None
         if path is None:
             path, state = self.checkpoints.load_newest(self.modules, ema_model=ema_model)
@@ -428,7 +433,13 @@ class Trainer:
         else:
             path = Path(path)
             state = self.checkpoints.load(path, self.modules, ema_model=ema_model)
-        self.optimizer.load_state_dict(state["optimizer"])
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])
+        else:
+            print(f"[rl4d] warning: checkpoint {Path(path).name} keeps no optimizer state (only a run's newest "
+                  "checkpoint keeps it): resuming with fresh AdamW moments; weights, EMA, "
+                  "LR schedule and data order are restored, but the run is no longer bitwise equal to an "
+                  "uninterrupted one", file=sys.stderr, flush=True)
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
         if self.ema is not None:

@@ -2,16 +2,20 @@
 
 A recipe ends with ``if __name__ == "__main__": run_cli(main)``. Called that way, a :class:`UserError` (or an
 unknown task name from ``envs.tasks``) is printed as one ``error: ...`` line on stderr and the process exits with
-status 2, like a bad flag does; Ctrl-C exits with status 130 after the trainer said what it saved. Everything else
-is a bug and keeps its traceback. Called from Python (``main(argv)``), the exceptions propagate unchanged.
+status 2, like a bad flag does; a :class:`RunFailure` (something outside the program stopped the run: a full disk,
+a killed worker process) is one line too, with status 1; Ctrl-C exits with status 130 after the trainer said what it
+saved. Everything else is a bug and keeps its traceback. Called from Python (``main(argv)``), the exceptions
+propagate unchanged.
 """
 from __future__ import annotations
 
+import errno
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-__all__ = ["ConfigError", "MissingInputError", "UserError", "is_user_error", "run_cli"]
+__all__ = ["ConfigError", "MissingInputError", "RunFailure", "UserError", "is_disk_full", "is_run_failure",
+           "is_user_error", "run_cli"]
 
 
 class UserError(Exception):
@@ -24,6 +28,21 @@ class ConfigError(UserError, ValueError):
 
 class MissingInputError(UserError, FileNotFoundError):
     """A file or folder named by the config does not exist."""
+
+
+class RunFailure(Exception):
+    """Not a bug and not a bad input: something outside the program stopped the run (a full disk, a killed worker
+    process). The message says what happened, what on disk is intact and how to go on."""
+
+
+def is_disk_full(err: BaseException) -> bool:
+    """True for an ``OSError`` of a full disk or an exhausted quota."""
+    return isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def is_run_failure(err: BaseException) -> bool:
+    """True for :class:`RunFailure` and a disk-full ``OSError`` (the caches raise those with a clear message)."""
+    return isinstance(err, RunFailure) or is_disk_full(err)
 
 
 def is_user_error(err: BaseException) -> bool:
@@ -39,14 +58,15 @@ def _one_line(err: BaseException) -> str:
 
 
 def run_cli(main: Callable[..., Any], argv: Sequence[str] | None = None) -> Any:
-    """Run a recipe's ``main(argv)``; user errors -> one stderr line and exit 2, Ctrl-C -> exit 130."""
+    """Run a recipe's ``main(argv)``; user errors -> one stderr line and exit 2, run failures -> one line and exit 1,
+    Ctrl-C -> exit 130."""
     try:
         return main(argv)
     except KeyboardInterrupt:
         print("[rl4d] interrupted", file=sys.stderr)
         raise SystemExit(130) from None
     except Exception as err:
-        if not is_user_error(err):
+        if not (is_user_error(err) or is_run_failure(err)):
             raise
         print(f"error: {_one_line(err)}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(2 if is_user_error(err) else 1) from None
