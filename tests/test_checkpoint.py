@@ -320,6 +320,49 @@ def test_resume_drops_replayed_records_and_accumulates_wall_time(tmp_path):
     assert state["elapsed_s"] >= 100.0
 
 
+class _FakeWandbRun:
+    """Records what a RunLogger sends to wandb: ``sent`` is a list of (key, step)."""
+
+    def __init__(self):
+        self.sent = []
+
+    def log(self, data, step):
+        self.sent += [(k, step) for k in data]
+
+    def finish(self):
+        pass
+
+
+def test_a_resume_does_not_send_the_replayed_steps_to_wandb_again(tmp_path, monkeypatch):
+    from agents.training import RunLogger, WandbConfig
+
+    runs = []
+    monkeypatch.setattr(RunLogger, "_init_wandb", lambda self, config: runs.append(_FakeWandbRun()) or runs[-1])
+    run = tmp_path / "part"
+
+    def trainer(**overrides):
+        torch.manual_seed(0)
+        model = ToyModel()
+        cfg = small_train_config(steps=24, checkpoint_every=8, log_every=1, **overrides)
+        logger = RunLogger(run, WandbConfig(mode="offline"))
+        return Trainer(model, ToyLoss(model), make_batches(cfg.seed, cfg.batch_size), cfg, run, agent="toy",
+                       logger=logger, evaluate=lambda model: {"success_rate": 1.0})
+
+    part = trainer()
+    for _ in range(11):  # killed at step 11 (before its step-10 evaluation was logged), last checkpoint at 8
+        part.train_step(part._next_batch())
+        part._flush_window()
+        if part.step % 8 == 0:
+            part.save_checkpoint()
+    part.logger.close()
+    trainer(resume=True, eval_every=10).fit()
+    first, resumed = runs
+    assert sorted(s for k, s in first.sent if k == "train/loss") == list(range(1, 12))
+    assert sorted(s for k, s in resumed.sent if k == "train/loss") == list(range(12, 25))  # 9-11 not again
+    assert sorted(s for k, s in resumed.sent if k == "eval/success_rate") == [10, 20, 24]  # 10 was never sent
+    assert _steps(run / "metrics.jsonl") == sorted(_steps(run / "metrics.jsonl"))
+
+
 def test_nan_stop_logs_the_steps_computed_before_it(tmp_path):
     from agents.training import NonFiniteLossError
 

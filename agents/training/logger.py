@@ -3,6 +3,11 @@
 ``WANDB_DIR`` is set to the run dir so wandb's files stay with the run; offline mode never opens a network
 connection (sync later with ``wandb sync <run_dir>/wandb/offline-run-*``). The wandb run id is kept in
 ``<run_dir>/wandb_id.txt`` so a resumed run appends to the same wandb run.
+
+A resumed run computes again the steps between its checkpoint and the point where the earlier process stopped.
+Their JSONL records are replaced (:meth:`RunLogger.drop_records_after`), but wandb cannot take a logged value
+back, so the logger sends wandb only what the earlier processes had not sent: per key, the steps after the last
+one the JSONL recorded for it (an evaluation the earlier process never finished is still sent).
 """
 from __future__ import annotations
 
@@ -19,7 +24,7 @@ import torch
 
 from agents.training.config import WandbConfig
 
-__all__ = ["RunLogger", "drop_records_after"]
+__all__ = ["RunLogger", "drop_records_after", "read_records"]
 
 
 def _to_python(value: Any) -> Any:
@@ -48,6 +53,7 @@ class RunLogger:
         self.path = self.run_dir / jsonl_name
         self._file = open(self.path, "a", buffering=1)
         self._wandb_run = None
+        self._wandb_sent: dict[str, int] = {}  # key -> last step an earlier process of this run sent to wandb
         if self.cfg.mode != "disabled":
             self._wandb_run = self._init_wandb(config)
 
@@ -72,12 +78,22 @@ class RunLogger:
         record = {"step": int(step), "time": round(time.time(), 3), **clean}
         self._file.write(json.dumps(record, default=_json_default) + "\n")
         if self._wandb_run is not None:
-            self._wandb_run.log({k: v for k, v in clean.items() if isinstance(v, (int, float))}, step=int(step))
+            new = {k: v for k, v in clean.items() if isinstance(v, (int, float)) and self._unsent(k, step)}
+            if new:
+                self._wandb_run.log(new, step=int(step))
+
+    def _unsent(self, key: str, step: int) -> bool:
+        """False for a replayed step: an earlier process of this run already sent ``key`` at ``step`` or later."""
+        return int(step) > self._wandb_sent.get(key, -1)
 
     def drop_records_after(self, step: int) -> int:
-        """Remove the JSONL records past ``step`` (a resumed run writes them again); returns how many."""
+        """Remove the JSONL records past ``step`` (a resumed run writes them again); returns how many. What the
+        records held was sent to wandb already: those keys and steps are not sent again."""
         self._file.close()
         try:
+            for record in read_records(self.path):
+                for key in record.keys() - {"step", "time"}:
+                    self._wandb_sent[key] = max(self._wandb_sent.get(key, -1), record["step"])
             return drop_records_after(self.path, step)
         finally:
             self._file = open(self.path, "a", buffering=1)  # noqa: SIM115 - kept open for the logger's life
@@ -85,7 +101,7 @@ class RunLogger:
     def log_video(self, path: str | Path, step: int, key: str = "eval/video", fps: int = 20) -> None:
         """Record a saved GIF/MP4 (path in the JSONL; the file itself in wandb)."""
         self._file.write(json.dumps({"step": int(step), "time": round(time.time(), 3), key: str(path)}) + "\n")
-        if self._wandb_run is not None:
+        if self._wandb_run is not None and self._unsent(key, step):
             import wandb
 
             self._wandb_run.log({key: wandb.Video(str(path), fps=fps)}, step=int(step))
@@ -102,6 +118,20 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def read_records(path: str | Path) -> list[dict[str, Any]]:
+    """The records of the JSONL file ``path`` that have an integer ``step`` (a torn last line is skipped)."""
+    path = Path(path)
+    records = []
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            record = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(record, dict) and isinstance(record.get("step"), int):
+            records.append(record)
+    return records
 
 
 def drop_records_after(path: str | Path, step: int) -> int:
