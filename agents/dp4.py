@@ -214,18 +214,34 @@ def world_model_preview(loss: DP4Loss, batch, max_samples: int = 4):
         wm.train(was_training)
 
 
-def save_world_model_preview(run_dir, policy, loss: DP4Loss, sampler, samples: int = 4):
-    """``AgentParts.after_training`` hook: ``<run_dir>/world_model_preview.png`` over windows spread across the
-    demos (rows: observed RGB | rendered RGB | observed depth | rendered depth | true next RGB | predicted next
-    RGB | true next depth | predicted next depth). Returns the path (None without a world model)."""
-    import imageio.v3 as iio
+def save_world_model_preview(run_dir, policy, loss: DP4Loss, sampler, samples: int = 4, step: int | None = None):
+    """``AgentParts.after_training`` / ``on_evaluation`` hook: ``<run_dir>/world_model_preview.png``, a labelled
+    figure (``world_models.preview_figure``) of the world model on windows spread across the demos: observed |
+    rendered RGB and depth, true | predicted next RGB and depth, with per-tile L1 and a depth colour bar in metres.
+    With ``step`` (at an evaluation) a copy goes to ``<run_dir>/eval/world_model_step_<step>.png`` too. Returns the
+    path (None without a world model)."""
+    import shutil
 
-    if loss.world_model is None:
+    from world_models.preview_figure import save_preview_figure
+
+    wm = loss.world_model
+    if wm is None:
         return None
     windows = torch.linspace(0, sampler.num_windows - 1, samples).round().long()
-    path = Path(run_dir) / "world_model_preview.png"
-    iio.imwrite(path, world_model_preview(loss, sampler.batch(windows), max_samples=samples))
-    print(f"[rl4d] world-model preview: {path}")
+    was_training = wm.training
+    wm.eval()
+    try:
+        frames = wm.preview_frames(sampler.batch(windows), max_samples=samples)
+    finally:
+        wm.train(was_training)
+    label = f"step {step}" if step is not None else "after training"
+    path = save_preview_figure(frames, wm.PREVIEW_COLUMNS, Path(run_dir) / "world_model_preview.png",
+                               title=f"DP4 world model, {label} (rows: demo windows spread over the episodes)")
+    if step is not None:
+        (Path(run_dir) / "eval").mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, Path(run_dir) / "eval" / f"world_model_step_{step:08d}.png")
+    else:
+        print(f"[rl4d] world-model preview: {path}")
     return path
 
 
@@ -236,7 +252,7 @@ def dp4_agent_parts(model: DP4Config, shapes, action_dim: int, task_box) -> Agen
     extra, next_keys = world_model_keys(model)
     keys = list(dict.fromkeys([*policy.obs_encoder.obs_keys, *extra]))
     return AgentParts(policy, loss, sampler_keys=keys, next_obs_keys=next_keys,
-                      after_training=save_world_model_preview)
+                      after_training=save_world_model_preview, on_evaluation=save_world_model_preview)
 
 
 __all__ = [

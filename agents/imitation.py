@@ -115,6 +115,8 @@ class AgentParts:
         sampler_keys: observation keys the loss reads from ``("obs", key)`` (policy keys plus world-model keys).
         next_obs_keys: keys needed at ``("next_obs", key)`` (empty when no world model is trained).
         after_training: optional hook ``(run_dir, policy, loss, sampler) -> None`` (e.g. render preview PNGs).
+        on_evaluation: optional hook ``(run_dir, policy, loss, sampler, step=step) -> None`` run after every
+            evaluation (e.g. DP4's world-model preview at that step).
     """
 
     policy: nn.Module
@@ -122,6 +124,7 @@ class AgentParts:
     sampler_keys: Sequence[str]
     next_obs_keys: Sequence[str] = ()
     after_training: Callable[..., None] | None = None
+    on_evaluation: Callable[..., None] | None = None
 
 
 def qualify_task(task: str, suite: str) -> str:
@@ -163,6 +166,38 @@ def env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, A
     if cfg.data.cameras is not None:
         kwargs["cameras"] = list(cfg.data.cameras) if len(cfg.data.cameras) > 1 else cfg.data.cameras[0]
     return kwargs
+
+
+class EvaluationWithPictures:
+    """``evaluate(model, step=...)`` for the trainer: the evaluator, then the run's pictures at that step.
+
+    Refreshes ``<run_dir>/curves.png`` (``agents.run_curves``) with the evaluations so far and calls ``hook(step=...)``
+    (e.g. DP4's world-model preview). A picture that fails to draw is a warning, never the end of a run.
+    """
+
+    def __init__(self, evaluator: Callable[..., dict], run_dir: Path, title: str = "",
+                 hook: Callable[..., Any] | None = None) -> None:
+        self.evaluator, self.run_dir, self.title, self.hook = evaluator, Path(run_dir), title, hook
+
+    def __call__(self, model: torch.nn.Module, step: int | None = None) -> dict[str, Any]:
+        import warnings
+
+        from agents.run_curves import save_run_curves
+
+        result = self.evaluator(model, step=step)
+        try:
+            path = self.run_dir / "evals.jsonl"
+            earlier = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+            by_step = {int(e["step"]): e for e in earlier if isinstance(e, dict) and "step" in e}
+            if step is not None:
+                by_step[int(step)] = {"step": int(step), **result}
+            save_run_curves(self.run_dir, [by_step[s] for s in sorted(by_step)], title=self.title)
+            if self.hook is not None:
+                self.hook(step=step)
+        except Exception as err:  # noqa: BLE001 (pictures are for people; a failed one must not cost the run)
+            warnings.warn(f"could not draw the run's pictures at step {step}: {type(err).__name__}: {err}",
+                          stacklevel=2)
+        return result
 
 
 def _imported_demos(cfg: ImitationConfig, data_keys: Sequence[str]):
@@ -275,11 +310,14 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     env_factory = functools.partial(make_env, cfg.task, **env_kwargs(cfg, eval_obs))
     evaluator = Evaluator(env_factory, cfg.eval, out_dir=run_dir / "eval",
                           policy_factory=RecedingHorizonPolicy.from_policy, device=device)
+    evaluate = EvaluationWithPictures(evaluator, run_dir, title=f"{cfg.agent} {cfg.task} seed {cfg.train.seed}",
+                                      hook=parts.on_evaluation and functools.partial(
+                                          parts.on_evaluation, run_dir, policy, parts.loss, sampler))
     logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
 
     # 5. train
     try:
-        trainer = Trainer(policy, parts.loss, batches, cfg.train, run_dir, evaluate=evaluator, logger=logger,
+        trainer = Trainer(policy, parts.loss, batches, cfg.train, run_dir, evaluate=evaluate, logger=logger,
                           agent=cfg.agent, config=cfg)
         fit_summary = trainer.fit()
         timings["train_and_eval_s"] = trainer.elapsed_s  # summed over the processes of a resumed run

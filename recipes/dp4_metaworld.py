@@ -5,8 +5,10 @@
     python recipes/dp4_metaworld.py --preset paper --train.device cuda --wandb.mode online
     python recipes/dp4_metaworld.py --resume                            # continue a killed run
 
-After training it writes ``<run_dir>/world_model_preview.png``: per row observed RGB | rendered RGB | observed
-depth | rendered depth | true next RGB | predicted next RGB | true next depth | predicted next depth.
+At every evaluation and after training it writes ``<run_dir>/world_model_preview.png``, a labelled figure: per
+demo window observed | rendered RGB and depth, true | predicted next RGB and depth, with per-tile L1 and a depth
+colour bar in metres (a copy per evaluation in ``eval/world_model_step_<step>.png``), and ``curves.png``
+(training losses and success against step).
 """
 
 from __future__ import annotations

@@ -7,6 +7,8 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -177,6 +179,28 @@ def test_render_preview_from_policy_features(frames):
     assert grid.dtype.name == "uint8" and grid.shape == (2 * 12, 8 * 12, 3)
 
 
+def test_labelled_preview_figure(frames, tmp_path):
+    """The figure a user opens: 8 titled columns at >= 128 px a tile, per-tile L1 that is 0 for a perfect render."""
+    from PIL import Image
+
+    from world_models.preview_figure import save_preview_figure, tile_errors
+
+    torch.manual_seed(0)
+    _, loss = build(tiny_cfg(), frames)
+    wm = loss.world_model.eval()
+    samples = wm.preview_frames(make_batch(frames), max_samples=2)
+    assert len(samples) == 2 and list(samples[0]) == list(wm.PREVIEW_COLUMNS)
+    assert samples[0]["observed depth"].shape == (12, 12) and samples[0]["rendered RGB"].shape == (12, 12, 3)
+    errors = tile_errors(samples[0])
+    assert set(errors) == {"rendered RGB", "rendered depth", "predicted next RGB", "predicted next depth"}
+    assert errors["rendered RGB"] > 0
+    perfect = {**samples[0], "rendered RGB": samples[0]["observed RGB"]}
+    assert tile_errors(perfect)["rendered RGB"] == 0.0
+    path = save_preview_figure(samples, wm.PREVIEW_COLUMNS, tmp_path / "p.png", title="t")
+    width, height = Image.open(path).size
+    assert width >= 8 * 128 and height >= 2 * 128
+
+
 def test_config_validation():
     with pytest.raises(ValueError, match="world_model"):
         DP4Config(world_model="rgbd4")
@@ -215,6 +239,15 @@ def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
     ])
     preview = run_dir / "world_model_preview.png"
     assert preview.is_file() and preview.stat().st_size > 0
+    # pictures at the evaluation (step 6): the run's curves and a world-model preview of that step
+    assert (run_dir / "curves.png").stat().st_size > 1000
+    assert (run_dir / "eval" / "world_model_step_00000006.png").stat().st_size > 1000
+    import shutil
+
+    ARTIFACTS = Path(__file__).parent / "artifacts"
+    ARTIFACTS.mkdir(exist_ok=True)
+    shutil.copyfile(preview, ARTIFACTS / "dp4_smoke_world_model_preview.png")
+    shutil.copyfile(run_dir / "curves.png", ARTIFACTS / "dp4_smoke_curves.png")
     import json
 
     evals = [json.loads(line) for line in (run_dir / "evals.jsonl").read_text().splitlines()]

@@ -299,11 +299,14 @@ class DynamicGaussianWorldModelLoss(LossModule):
         )
 
     # ---------------------------------------------------------------- preview
+    PREVIEW_COLUMNS = ("observed RGB", "rendered RGB", "observed depth", "rendered depth", "true next RGB",
+                       "predicted next RGB", "true next depth", "predicted next depth")
+    """what each tile of a preview row shows (``preview_frames`` values in this order)."""
+
     @torch.no_grad()
-    def render_preview(self, batch: TensorDictBase, max_samples: int = 4) -> np.ndarray:
-        """A uint8 image grid ``[rows * h, 8 * w, 3]``: per sample (first view) observed RGB | rendered RGB |
-        observed depth | rendered depth | true next RGB | predicted next RGB | true next depth | predicted next
-        depth (depth in a shared per-row grey scale, black = invalid). Save with ``imageio.imwrite``."""
+    def preview_frames(self, batch: TensorDictBase, max_samples: int = 4) -> list[dict[str, np.ndarray]]:
+        """Per sample (first view, at the supervision size): ``{column: array}`` for :data:`PREVIEW_COLUMNS`,
+        RGB ``[h, w, 3]`` float in [0, 1] and depth ``[h, w]`` in metres (0 = no depth)."""
         keys = self.tensor_keys
         n = min(max_samples, batch.batch_size[0])
         index = torch.arange(n, device=batch.get(keys.point_cloud).device)
@@ -311,24 +314,30 @@ class DynamicGaussianWorldModelLoss(LossModule):
         rgb, depth, k, e = self._frame(batch, index, keys.pixels, keys.depth, keys.intrinsics, keys.extrinsics, True)
         nrgb, ndepth, nk, ne = self._frame(batch, index, keys.next_pixels, keys.next_depth, keys.next_intrinsics,
                                            keys.next_extrinsics, False)
-        size = tuple(depth.shape[-2:])
-        cur = self._render(gaussians, k, e, size)
+        cur = self._render(gaussians, k, e, tuple(depth.shape[-2:]))
         nxt = self._render(next_gaussians, nk, ne, tuple(ndepth.shape[-2:]))
+        tiles = (rgb, cur["rgb"], depth, cur["depth"], nrgb, nxt["rgb"], ndepth, nxt["depth"])
+        return [{name: t[i, 0].clamp(min=0).cpu().numpy() for name, t in zip(self.PREVIEW_COLUMNS, tiles)}
+                for i in range(n)]
+
+    def render_preview(self, batch: TensorDictBase, max_samples: int = 4) -> np.ndarray:
+        """A uint8 image grid ``[rows * h, 8 * w, 3]`` of :meth:`preview_frames` (columns :data:`PREVIEW_COLUMNS`;
+        depth in a shared per-row grey scale, near = bright, black = invalid). Save with ``imageio.imwrite``; the
+        labelled figure is ``world_models.preview_figure.save_preview_figure``."""
         rows = []
-        for i in range(n):
-            depths = [depth[i, 0], cur["depth"][i, 0], ndepth[i, 0], nxt["depth"][i, 0]]
-            valid = torch.cat([d[d > 0] for d in depths])
-            lo, hi = (valid.min().item(), valid.max().item()) if valid.numel() else (0.0, 1.0)
-
-            def grey(d):
-                g = ((hi - d) / max(hi - lo, 1e-6)).clamp(0, 1) * 0.85 + 0.15  # near = bright
-                return torch.where(d > 0, g, torch.zeros_like(g)).unsqueeze(-1).expand(*d.shape, 3)
-
-            tiles = [rgb[i, 0], cur["rgb"][i, 0], grey(depths[0]), grey(depths[1]),
-                     nrgb[i, 0], nxt["rgb"][i, 0], grey(depths[2]), grey(depths[3])]
-            rows.append(torch.cat([t.clamp(0, 1) for t in tiles], dim=1))
-        grid = torch.cat(rows, dim=0)
-        return (grid * 255).round().to(torch.uint8).cpu().numpy()
+        for frames in self.preview_frames(batch, max_samples):
+            depths = [frames[c] for c in self.PREVIEW_COLUMNS if c.endswith("depth")]
+            valid = np.concatenate([d[d > 0] for d in depths])
+            lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 1.0)
+            tiles = []
+            for name in self.PREVIEW_COLUMNS:
+                t = frames[name]
+                if name.endswith("depth"):
+                    g = np.clip((hi - t) / max(hi - lo, 1e-6), 0, 1) * 0.85 + 0.15
+                    t = np.repeat(np.where(t > 0, g, 0.0)[..., None], 3, axis=-1)
+                tiles.append(np.clip(t, 0, 1))
+            rows.append(np.concatenate(tiles, axis=1))
+        return (np.concatenate(rows, axis=0) * 255).round().astype(np.uint8)
 
 
 __all__ = ["DynamicGaussianWorldModelLoss", "resize_rgbd"]
