@@ -26,7 +26,6 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np
 import torch
 
 from agents.diffuview import PRETRAIN_AGENT
@@ -63,6 +62,8 @@ class PretrainDataConfig:
     """views per training sample (a random subset of the stored ones); None = all."""
     cache_dir: str | None = field(default=None, metadata={"fingerprint": False})
     """cache root; None = $RL4D_CACHE/demos or ~/.cache/rl4d/demos."""
+    rebuild: bool = field(default=False, metadata={"fingerprint": False})
+    """render the multi-view data again, replacing a cached copy (e.g. one reported as damaged)."""
 
     def __post_init__(self) -> None:
         self.tasks = tuple(self.tasks)
@@ -140,7 +141,7 @@ def load_datasets(cfg: DiffuViewPretrainConfig, progress: bool = True) -> list[t
         task = qualify_task(task, "metaworld")
         ds = build_multiview_dataset(task, num_states=cfg.data.num_states, views_per_state=cfg.data.views_per_state,
                                      image_size=cfg.data.image_size, seed=cfg.data.seed,
-                                     cache_dir=cfg.data.cache_dir, progress=progress)
+                                     cache_dir=cfg.data.cache_dir, rebuild=cfg.data.rebuild, progress=progress)
         train, hold = ds.split(holdout_fraction=cfg.data.holdout_fraction, seed=cfg.data.seed)
         if len(train) == 0 or len(hold) == 0:
             raise ValueError(f"{task}: split gave {len(train)} train / {len(hold)} held-out states; "
@@ -173,18 +174,11 @@ def heldout_batch(datasets, cfg: DiffuViewPretrainConfig, device):
 
 
 # ------------------------------------------------------------------------------------------------------- outputs
-def _to_uint8(images: torch.Tensor, scale: int) -> np.ndarray:
-    """``[..., 3, H, W]`` in [0, 1] -> uint8 ``[..., H*s, W*s, 3]`` (nearest up-sampling)."""
-    x = (images.clamp(0, 1) * 255).round().to(torch.uint8).movedim(-3, -1)
-    if scale > 1:
-        x = x.repeat_interleave(scale, -3).repeat_interleave(scale, -2)
-    return x.cpu().numpy()
-
-
 @torch.no_grad()
 def save_grid(model, batch, num_sources: int, path: Path, steps: int, seed: int = 0, max_rows: int = 8) -> Path:
-    """PNG: one row per held-out state: sources | warp-only | generated | true target (first target view)."""
-    import imageio.v3 as iio
+    """Labelled PNG: one row per held-out state: sources | warp-only | generated | true target (first target view),
+    with the L1 of warp-only and generated against the true target under each tile."""
+    from world_models.preview_figure import save_preview_figure
 
     rows = min(max_rows, batch.batch_size[0])
     b = batch[:rows]
@@ -194,19 +188,12 @@ def save_grid(model, batch, num_sources: int, path: Path, steps: int, seed: int 
     warped = model.warp_baseline(src, tgt)[:, 0]
     truth = model.resize_images(tgt["rgb"])[:, 0]
     sources = model.resize_images(src["rgb"])  # [R, N, 3, H, W]
-    scale = max(1, 96 // truth.shape[-1])
-    cols = [sources[:, i] for i in range(num_sources)] + [warped, generated, truth]
-    tiles = [_to_uint8(c, scale) for c in cols]  # each [R, h, w, 3]
-    pad = np.full((rows, tiles[0].shape[1], 4, 3), 255, np.uint8)
-    pieces = []
-    for tile in tiles:
-        pieces += [tile, pad]
-    row_imgs = np.concatenate(pieces[:-1], axis=2)  # [R, h, W_total, 3]
-    hpad = np.full((rows, 4, row_imgs.shape[2], 3), 255, np.uint8)
-    grid = np.concatenate(np.concatenate([row_imgs, hpad], axis=1), axis=0)[:-4]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, grid)
-    return path
+    names = [f"source {i + 1}" for i in range(num_sources)] + ["warp only", "generated", "true target"]
+    images = [sources[:, i] for i in range(num_sources)] + [warped, generated, truth]
+    samples = [{n: img[r].clamp(0, 1).movedim(0, -1).cpu().numpy() for n, img in zip(names, images)}
+               for r in range(rows)]
+    return save_preview_figure(samples, names, path, pairs={"warp only": "true target", "generated": "true target"},
+                               title=f"DiffuView pretraining: {num_sources} source view(s) -> target view")
 
 
 def cross_view_table(model, batch, sources, steps: int) -> list[dict]:

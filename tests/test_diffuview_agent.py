@@ -199,7 +199,7 @@ def test_pretrain_recipe_writes_psnr_table_grids_and_weights(pretrained_run, mon
         assert 0 < row["psnr_diffusion"] < 60 and 0 < row["psnr_warp"] < 60
     assert "PSNR warp-only" in (run / "results.md").read_text()
     grid = iio.imread(run / "grid_n1.png")
-    assert grid.shape[-1] == 3 and grid.shape[1] > 3 * grid.shape[0] / 2  # 4 columns, 2 rows
+    assert grid.shape[-1] in (3, 4) and grid.shape[1] > 3 * grid.shape[0] / 2  # 4 labelled columns, 2 rows
     backbone = pretrained_backbone_config(run)
     assert backbone.image_size == (16, 16)
     model = backbone.build()

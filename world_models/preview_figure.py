@@ -1,10 +1,12 @@
-"""A labelled figure of what DP4's world model renders: observed vs rendered RGB-D now, true vs predicted next.
+"""A labelled figure of what a model renders against what was observed: DP4's world model, DiffuView's views.
 
-One row per sample, the columns of ``DynamicGaussianWorldModelLoss.PREVIEW_COLUMNS`` with their titles; tiles are
+One row per sample, titled columns (e.g. ``DynamicGaussianWorldModelLoss.PREVIEW_COLUMNS``: observed vs rendered
+RGB-D now, true vs predicted next; DiffuView's pretraining grid: sources, warp-only, generated, true target); tiles are
 drawn at >= 128 px (the supervision size upscaled with nearest, so pixels stay visible as pixels); depth uses one
 colour scale per row (metres, colour bar at the row's end, black = no depth); every rendered or predicted tile
-carries its mean absolute error against the observed one (RGB in [0, 1] units; depth in metres over pixels where
-both have depth). Written next to the raw grid by ``agents.dp4.save_world_model_preview``.
+carries its mean absolute error against the observed one it is paired with (RGB in [0, 1] units; depth in metres
+over pixels where both have depth). Columns whose name ends in "depth" are depth maps. Drawn by
+``agents.dp4.save_world_model_preview`` and ``recipes/diffuview_pretrain.py``.
 """
 from __future__ import annotations
 
@@ -20,10 +22,11 @@ PAIRS = {"rendered RGB": "observed RGB", "rendered depth": "observed depth",
 """each rendered / predicted column and the observation it is scored against."""
 
 
-def tile_errors(frames: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Mean absolute error of every rendered / predicted tile (:data:`PAIRS`); NaN for depth without overlap."""
+def tile_errors(frames: Mapping[str, np.ndarray], pairs: Mapping[str, str] = PAIRS) -> dict[str, float]:
+    """Mean absolute error of every paired tile (``pairs``: column -> reference column); NaN for depth without
+    overlap."""
     errors = {}
-    for pred, true in PAIRS.items():
+    for pred, true in pairs.items():
         p, t = np.asarray(frames[pred], dtype=np.float64), np.asarray(frames[true], dtype=np.float64)
         if pred.endswith("depth"):
             both = (p > 0) & (t > 0)
@@ -34,8 +37,8 @@ def tile_errors(frames: Mapping[str, np.ndarray]) -> dict[str, float]:
 
 
 def save_preview_figure(samples: Sequence[Mapping[str, np.ndarray]], columns: Sequence[str], path: str | Path,
-                        title: str = "", tile_px: int = 128) -> Path:
-    """Draw ``samples`` (``preview_frames`` output) as a labelled PNG at ``path``."""
+                        title: str = "", tile_px: int = 128, pairs: Mapping[str, str] = PAIRS) -> Path:
+    """Draw ``samples`` (per row ``{column: [h, w, 3] RGB in [0, 1] or [h, w] depth}``) as a labelled PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,7 +52,7 @@ def save_preview_figure(samples: Sequence[Mapping[str, np.ndarray]], columns: Se
         depths = [np.asarray(frames[c]) for c in columns if c.endswith("depth")]
         valid = np.concatenate([d[d > 0] for d in depths]) if depths else np.zeros(0)
         lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.0, 1.0)
-        errors = tile_errors(frames)
+        errors = tile_errors(frames, pairs)
         image = None
         for c, name in enumerate(columns):
             ax = axes[r, c]
