@@ -72,9 +72,10 @@ class DataConfig:
     rebuild: bool = field(default=False, metadata={"fingerprint": False})
     """collect the demos again, replacing a cached copy (e.g. one reported as damaged)."""
     source: str = "expert"
-    """where the demos come from: ``expert`` (the task's rl4d expert, collected and cached) or ``zarr:PATH`` (a
-    DP3 / Diffusion Policy zarr replay buffer, imported once: ``envs/zarr_demos.py``; num_demos, demo_seed and
-    action_noise then do not apply, the point count and image size must match the file)."""
+    """where the demos come from: ``expert`` (the task's rl4d expert, collected and cached), ``zarr:PATH`` (a DP3 /
+    Diffusion Policy zarr replay buffer, ``envs/zarr_demos.py``) or ``lerobot:PATH`` (a LeRobot v2 dataset folder,
+    ``envs/lerobot_demos.py``), imported once; num_demos, demo_seed and action_noise then do not apply, and the
+    point count and image size must match the file."""
 
     def __post_init__(self) -> None:
         self.image_size = tuple(int(s) for s in self.image_size)
@@ -88,9 +89,9 @@ class DataConfig:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
         if self.action_noise is not None and not self.action_noise >= 0:
             raise ValueError(f"data.action_noise must be >= 0, got {self.action_noise}")
-        from envs.zarr_demos import zarr_source_path
+        from envs.imported_demos import parse_source
 
-        zarr_source_path(self.source)  # ValueError for anything but expert / zarr:PATH (the file is read at run time)
+        parse_source(self.source)  # ValueError for anything but expert / kind:PATH (the file is read at run time)
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
             raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
 
@@ -201,15 +202,15 @@ class EvaluationWithPictures:
 
 
 def _imported_demos(cfg: ImitationConfig, data_keys: Sequence[str]):
-    """``--data.source zarr:PATH``: the imported buffer, checked against what the run's env will evaluate with."""
+    """``--data.source kind:PATH``: the imported demos, checked against what the run's env will evaluate with."""
     from agents.training.user_errors import ConfigError, MissingInputError
     from envs import make_env
+    from envs.imported_demos import import_demos
     from envs.tasks import get_task
-    from envs.zarr_demos import import_zarr, zarr_source_path
 
     try:
-        demos = import_zarr(zarr_source_path(cfg.data.source), cfg.task, required=tuple(data_keys),
-                            max_episode_steps=get_task(cfg.task).max_episode_steps)
+        demos = import_demos(cfg.data.source, cfg.task, required=tuple(data_keys),
+                             max_episode_steps=get_task(cfg.task).max_episode_steps)
     except FileNotFoundError as err:
         raise MissingInputError(f"data.source: {err}") from err
     except (KeyError, ValueError) as err:

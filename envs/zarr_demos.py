@@ -24,23 +24,19 @@ layout is two zarr groups; the ``zarr`` package does the storage.
 """
 from __future__ import annotations
 
-import datetime
 import os
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from envs.cache_files import (
-    STORAGE_DIR,
-    column_checksums,
-    column_manifest,
-    config_hash,
-    publish_folder,
-    remove_dead_temp_folders,
-    temp_folder_for,
+from envs.imported_demos import (
+    check_episode_ends,
+    check_required,
+    parse_source,
+    source_fingerprint,
+    write_imported_demos,
 )
 
 __all__ = ["DP3_KEYS", "export_zarr", "import_zarr", "zarr_source_path"]
@@ -49,17 +45,11 @@ DP3_KEYS: dict[str, str] = {"point_cloud": "point_cloud", "state": "agent_pos", 
                             "img": "pixels", "depth": "depth"}
 """zarr name -> rl4d name for DP3's and Diffusion Policy's buffers (``state`` is DP3's ``agent_pos``)."""
 
-ZARR_PREFIX = "zarr:"
-PROGRESS_KEY = "episode_progress"
-
 
 def zarr_source_path(source: str) -> Path | None:
-    """``"zarr:PATH"`` (``--data.source``) -> ``PATH``; None for ``"expert"``."""
-    if source == "expert":
-        return None
-    if not source.startswith(ZARR_PREFIX) or len(source) == len(ZARR_PREFIX):
-        raise ValueError(f"data.source must be 'expert' or 'zarr:PATH', got {source!r}")
-    return Path(source[len(ZARR_PREFIX):]).expanduser()
+    """``"zarr:PATH"`` (``--data.source``) -> ``PATH``; None for ``"expert"`` (see ``envs.imported_demos``)."""
+    parsed = parse_source(source)
+    return parsed[1] if parsed is not None and parsed[0] == "zarr" else None
 
 
 def _open(path: Path):
@@ -79,28 +69,6 @@ def _open(path: Path):
     return root
 
 
-def _episode_ends(root, path: Path, num_frames: int) -> np.ndarray:
-    ends = np.asarray(root["meta"]["episode_ends"][:], dtype=np.int64)
-    if ends.ndim != 1 or len(ends) == 0:
-        raise ValueError(f"{path}: meta/episode_ends must be a non-empty 1-D array, got shape {ends.shape}")
-    lengths = np.diff(np.concatenate([[0], ends]))
-    if (lengths < 2).any():
-        bad = int(np.argmax(lengths < 2))
-        raise ValueError(f"{path}: meta/episode_ends must increase by >= 2 frames per episode (an action and a final "
-                         f"observation); episode {bad} has {int(lengths[bad])} frames")
-    if int(ends[-1]) != num_frames:
-        raise ValueError(f"{path}: meta/episode_ends ends at frame {int(ends[-1])} but data/ arrays hold "
-                         f"{num_frames} frames")
-    return ends
-
-
-def _fingerprint(path: Path) -> list:
-    """(relative file, size, mtime_ns) of every file under the buffer: a cheap content key for the cache."""
-    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
-    return [[str(p.relative_to(path) if path.is_dir() else p.name), p.stat().st_size, p.stat().st_mtime_ns]
-            for p in files]
-
-
 def import_zarr(path: str | os.PathLike, task: str, keys: Mapping[str, str] | None = None,
                 required: tuple[str, ...] = (), max_episode_steps: int | None = None,
                 cache_dir: str | os.PathLike | None = None):
@@ -113,71 +81,23 @@ def import_zarr(path: str | os.PathLike, task: str, keys: Mapping[str, str] | No
         required: rl4d keys the agent reads; a missing one is a ``KeyError`` naming it and what the file has.
         max_episode_steps: the task's episode length, for ``episode_progress`` (``step / max_episode_steps``).
     """
-    from envs.demos import FORMAT_VERSION, DemoDataset, _checksum, _rl4d_version, demo_cache_dir
-
     path = Path(path).expanduser().resolve()
     keys = dict(DP3_KEYS if keys is None else keys)
     root = _open(path)
     present = {z: r for z, r in keys.items() if z in root["data"]}
     if "action" not in present.values():
         raise KeyError(f"{path}: no data/ array maps to 'action' (map: {keys}; data/ has {sorted(root['data'])})")
-    computed = {PROGRESS_KEY} if max_episode_steps else set()
-    for key in required:
-        if key not in present.values() and key not in computed:
-            zarr_names = [z for z, r in keys.items() if r == key] or [key]
-            raise KeyError(f"{path}: the agent reads {key!r} but data/ has no {' or '.join(zarr_names)} "
-                           f"(data/ has {sorted(root['data'])}; map other names with a key map)")
-    config = {"source": "zarr", "path": str(path), "files": _fingerprint(path), "task": task,
-              "keys": present, "max_episode_steps": max_episode_steps, "format_version": FORMAT_VERSION}
-    key = config_hash(config)
-    task_dir = demo_cache_dir(cache_dir) / f"zarr__{task.replace('/', '__')}"
-    target = task_dir / key
-    if target.exists():
-        return DemoDataset.load(target)
-
+    check_required(tuple(required), set(present.values()), path, list(root["data"]),
+                   lambda key: [f"data/{z}" for z, r in keys.items() if r == key] or [f"data/{key}"],
+                   max_episode_steps)
     lengths = {z: int(root["data"][z].shape[0]) for z in present}
     if len(set(lengths.values())) != 1:
         raise ValueError(f"{path}: data/ arrays differ in length: {lengths}")
-    num_frames = next(iter(lengths.values()))
-    ends = _episode_ends(root, path, num_frames)
-    starts = np.concatenate([[0], ends[:-1]])
-    episode = np.repeat(np.arange(len(ends)), ends - starts)
-    step = np.arange(num_frames) - np.repeat(starts, ends - starts)
-    terminal = np.zeros((num_frames, 1), dtype=bool)
-    terminal[ends - 1] = True
+    ends = check_episode_ends(root["meta"]["episode_ends"][:], next(iter(lengths.values())), path)
     columns = {r: torch.from_numpy(np.ascontiguousarray(root["data"][z][:])) for z, r in present.items()}
-    for r, value in columns.items():
-        if value.is_floating_point() and not bool(torch.isfinite(value).all()):
-            raise ValueError(f"{path}: data/{next(z for z, v in present.items() if v == r)} holds NaN or Inf")
-        if value.is_floating_point() and value.dtype != torch.float32:
-            columns[r] = value.float()
-    if max_episode_steps and PROGRESS_KEY not in columns:
-        columns[PROGRESS_KEY] = torch.from_numpy(step / max_episode_steps).float().unsqueeze(-1)
-    rows = TensorDict({**columns, "episode": torch.from_numpy(episode), "step": torch.from_numpy(step),
-                       "is_terminal_obs": torch.from_numpy(terminal)}, batch_size=[num_frames])
-
-    task_dir.mkdir(parents=True, exist_ok=True)
-    remove_dead_temp_folders(task_dir)
-    tmp = temp_folder_for(target)
-    try:
-        tmp.mkdir(parents=True)
-        data = rows.memmap(tmp / STORAGE_DIR)
-        episode_lengths = [int(n) - 1 for n in ends - starts]
-        metadata = {
-            "format_version": FORMAT_VERSION, "rl4d_version": _rl4d_version(),
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "config": config, "num_rows": num_frames, "episode_lengths": episode_lengths,
-            "episode_seeds": [-1] * len(ends),
-            "episodes": [{"length": n, "seed": -1, "imported_from": str(path)} for n in episode_lengths],
-            "columns": column_manifest(data, tmp / STORAGE_DIR, batch_dims=1),
-            "checksum": _checksum(data), "column_checksums": column_checksums(data), "key": key,
-        }
-        publish_folder(tmp, target, metadata, DemoDataset.load)
-    finally:
-        import shutil
-
-        shutil.rmtree(tmp, ignore_errors=True)
-    return DemoDataset.load(target)
+    config = {"source": "zarr", "path": str(path), "files": source_fingerprint(path), "keys": present}
+    return write_imported_demos(columns, ends, task, config, path, cache_dir=cache_dir,
+                                max_episode_steps=max_episode_steps)
 
 
 def export_zarr(demos, path: str | os.PathLike, keys: Mapping[str, str] | None = None) -> Path:

@@ -63,20 +63,20 @@ def _dp3_file(path, frames=(5, 4), drop=(), ends=None, nan=False):
 
 def test_bad_buffers_are_one_clear_error_naming_the_key(tmp_path):
     cache = tmp_path / "cache"
-    with pytest.raises(KeyError, match="reads 'point_cloud' but data/ has no point_cloud"):
+    with pytest.raises(KeyError, match="reads 'point_cloud' but the file has no data/point_cloud"):
         import_zarr(_dp3_file(tmp_path / "a.zarr", drop=("point_cloud",)), TASK, required=("point_cloud",),
                     cache_dir=cache)
     with pytest.raises(KeyError, match="no data/ array maps to 'action'"):
         import_zarr(_dp3_file(tmp_path / "b.zarr", drop=("action",)), TASK, cache_dir=cache)
-    with pytest.raises(ValueError, match="episode_ends ends at frame 7 but data/ arrays hold 9 frames"):
+    with pytest.raises(ValueError, match="episodes end at frame 7 but the data holds 9 frames"):
         import_zarr(_dp3_file(tmp_path / "c.zarr", ends=[3, 7]), TASK, cache_dir=cache)
     with pytest.raises(ValueError, match="episode 1 has 1 frames"):
         import_zarr(_dp3_file(tmp_path / "d.zarr", frames=(8, 1)), TASK, cache_dir=cache)
-    with pytest.raises(ValueError, match="data/state holds NaN"):
+    with pytest.raises(ValueError, match="'agent_pos' holds NaN"):
         import_zarr(_dp3_file(tmp_path / "e.zarr", nan=True), TASK, cache_dir=cache)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         import_zarr(tmp_path / "missing.zarr", TASK, cache_dir=cache)
-    with pytest.raises(ValueError, match="'expert' or 'zarr:PATH'"):
+    with pytest.raises(ValueError, match="'expert' or one of"):
         zarr_source_path("hdf5:x")
     assert not any(p.name.startswith(".tmp") for p in cache.rglob("*"))  # nothing half-written was left
 
