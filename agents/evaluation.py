@@ -3,14 +3,15 @@
 ``Evaluator(env_factory, cfg)(model, step)`` runs ``cfg.episodes`` episodes over ``cfg.n_envs`` env copies
 (``SerialEnv``, or ``ParallelEnv`` with ``cfg.parallel``; a single env when ``n_envs == 1``) in waves::
 
-    wave w:  copy j seeded with  cfg.seed + w * n_envs + j  ->  Collector rollout of max_steps frames per copy
-             (reset at the start of the wave)  ->  each copy's episode = its frames up to its first ``done``
+    wave w:  copy j seeded with  cfg.seed + w * n_envs + j  ->  Collector batches of 25 frames per copy until
+             every copy is done (reset at the start of the wave)  ->  each copy's episode = its frames up to its
+             first ``done`` (the step limit, or its first success with ``cfg.end_at_success``)
 
 so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Per episode:
 ``success`` (``success_rate``): with ``cfg.end_at_success`` (default) the episode ends at its first success
-frame, so this counts episodes that reach the goal; otherwise success at its last step. Also recorded: success at
-any step (``success_rate_any``), at the env episode's last step (``success_rate_last_step``), return and length
-(up to the success frame when the episode ended there). The
+frame (``TerminateOnSuccess``), so this counts episodes that reach the goal; otherwise success at its last step
+(then ``success_rate_last_step`` too). Also recorded: success at any step (``success_rate_any``), return and
+length (up to the success frame when the episode ended there). The
 seeding depends only on (cfg.seed, episodes), never on the policy or the number of workers, so every agent
 evaluated with the same seed and episode count meets the same initial states. One GIF of the first episode is
 saved per evaluation from ``pixels`` (``[H, W, 3]``, or ``[V, H, W, 3]`` tiled side by side) when the env
@@ -71,9 +72,15 @@ class _ConsecutiveSeeds(TransformedEnv):
         return seed if seed is None or static_seed else seed + 1
 
 
-def _consecutive_seeds_env(env_factory: Callable[[], EnvBase]) -> EnvBase:
-    """Module-level (picklable through ``functools.partial``) so ``ParallelEnv`` workers can build it."""
-    return _ConsecutiveSeeds(env_factory(), auto_unwrap=False)  # keep the factory's env whole, layer on top
+def _consecutive_seeds_env(env_factory: Callable[[], EnvBase], end_at_success: bool = False) -> EnvBase:
+    """Module-level (picklable through ``functools.partial``) so ``ParallelEnv`` workers can build it; with
+    ``end_at_success`` an episode terminates at its first success (``TerminateOnSuccess``)."""
+    env = _ConsecutiveSeeds(env_factory(), auto_unwrap=False)  # keep the factory's env whole, layer on top
+    if end_at_success:
+        from envs.transforms import TerminateOnSuccess
+
+        env.append_transform(TerminateOnSuccess())
+    return env
 
 
 def _with_init_tracker(env: EnvBase) -> EnvBase:
@@ -124,7 +131,7 @@ class Evaluator:
         self.cfg = cfg
         factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
                    if cfg.camera_shift_deg else env_factory)
-        self.env_factory = functools.partial(_consecutive_seeds_env, factory)
+        self.env_factory = functools.partial(_consecutive_seeds_env, factory, end_at_success=cfg.end_at_success)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.policy_factory = policy_factory
         self.device = torch.device(device) if device is not None else None
@@ -166,8 +173,9 @@ class Evaluator:
         cfg, env = self.cfg, self.env
         policy = self.policy_factory(model) if self.policy_factory is not None else model
         n, T = cfg.n_envs, cfg.max_steps
+        chunk = min(T, self.CHUNK_FRAMES)
         batched = len(env.batch_size) > 0
-        collector = Collector(env, policy, frames_per_batch=n * T, total_frames=-1, reset_at_each_iter=True,
+        collector = Collector(env, policy, frames_per_batch=n * chunk, total_frames=-1, reset_at_each_iter=False,
                               policy_device=self.device, env_device=env.device, storing_device="cpu",
                               auto_register_policy_transforms=True, trust_policy=True)
         episodes: list[dict[str, Any]] = []
@@ -178,13 +186,12 @@ class Evaluator:
             for wave in range(waves):
                 wave_seed = cfg.seed + wave * n  # copy j: wave_seed + j (see _ConsecutiveSeeds)
                 collector.set_seed(wave_seed)
+                collector.reset()
                 if hasattr(policy, "reset"):
                     policy.reset()
                 start = time.perf_counter()
-                rollout = next(iterator)
+                rollout = self._wave(iterator, n, T, chunk, batched)
                 rollout_s += time.perf_counter() - start
-                if not batched:
-                    rollout = rollout.unsqueeze(0)
                 ends = self._episode_ends(rollout)
                 for j in range(n):
                     episodes.append(self._episode_record(rollout[j], ends[j], wave, j, wave_seed,
@@ -198,7 +205,6 @@ class Evaluator:
         result = {
             "success_rate": float(np.mean([e["success"] for e in episodes])),
             "success_rate_any": float(np.mean([e["success_any"] for e in episodes])),
-            "success_rate_last_step": float(np.mean([e["success_last_step"] for e in episodes])),
             "return_mean": float(np.mean([e["return"] for e in episodes])),
             "episode_length_mean": float(np.mean([e["length"] for e in episodes])),
             "episodes": len(episodes),
@@ -207,11 +213,31 @@ class Evaluator:
             "video": str(video) if video is not None else None,
             "per_episode": episodes,
         }
+        if not cfg.end_at_success:  # with end_at_success an episode has no step after its success to score
+            result["success_rate_last_step"] = result["success_rate"]
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             name = f"eval_step_{step:08d}.json" if step is not None else f"eval_{self._calls:04d}.json"
             (self.out_dir / name).write_text(json.dumps({"step": step, **result}, indent=2) + "\n")
         return result
+
+    CHUNK_FRAMES = 25
+    """frames per copy the collector steps before checking whether every copy's episode has ended."""
+
+    @staticmethod
+    def _wave(iterator, n: int, max_steps: int, chunk: int, batched: bool) -> TensorDictBase:
+        """``[n, <= max_steps]`` frames of one wave: collector batches of ``chunk`` frames per copy until every
+        copy has reached its first ``done`` (the step limit, or success with ``end_at_success``), so a solved
+        episode costs about its steps to success instead of ``max_steps``."""
+        parts, frames = [], 0
+        while frames < max_steps:
+            batch = next(iterator)
+            parts.append(batch if batched else batch.unsqueeze(0))
+            frames += chunk
+            done = torch.cat([p.get(("next", "done")).reshape(n, -1) for p in parts], dim=1)
+            if bool(done.any(dim=1).all()):
+                break
+        return torch.cat(parts, dim=1)[:, :max_steps]
 
     @staticmethod
     def _episode_ends(rollout: TensorDictBase) -> list[int]:
@@ -226,24 +252,23 @@ class Evaluator:
     @staticmethod
     def _episode_record(traj: TensorDictBase, end: int, wave: int, copy: int, wave_seed: int,
                         end_at_success: bool = True) -> dict[str, Any]:
-        """One episode's outcome; with ``end_at_success`` the episode is cut at its first success frame.
+        """One episode's outcome; with ``end_at_success`` the episode is cut at its first success frame (the env
+        already ended it there when ``TerminateOnSuccess`` is on; this also cuts rollouts of envs without it).
 
-        ``success`` is the episode's outcome under the config's definition; ``success_any`` (at some step) and
-        ``success_last_step`` (at the env episode's last step, ignoring ``end_at_success``) are kept beside it.
+        ``success`` is the episode's outcome under the config's definition, ``success_any`` success at some step.
         """
         key = ("next", "success")
         if key not in traj.keys(include_nested=True):
             raise KeyError("the env's steps carry no 'success' entry; evaluation needs success bool[1] per step "
                            f"(keys: {sorted(map(str, traj.keys(include_nested=True)))})")
         success = traj.get(key)[: end + 1].reshape(-1)
-        last_step = bool(success[-1])
         hits = torch.nonzero(success).flatten()
         if end_at_success and len(hits):
             end = int(hits[0])
         reward = traj.get(("next", "reward"))[: end + 1]
         return {
             "wave": wave, "copy": copy, "wave_seed": wave_seed, "seed": wave_seed + copy,
-            "success": bool(success[end]), "success_any": bool(len(hits)), "success_last_step": last_step,
+            "success": bool(success[end]), "success_any": bool(len(hits)),
             "return": float(reward.sum()), "length": end + 1,
         }
 

@@ -12,6 +12,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
+from torchrl.envs.transforms import Transform
 
 from agents.evaluation import Evaluator, evaluate_policy, summarize_runs
 from agents.training import EvalConfig
@@ -40,7 +41,7 @@ def test_evaluator_success_rates_video_and_json(tmp_path):
         res = ev(_policy(0.0), step=7)
     assert 0.0 <= res["success_rate"] <= 1.0 and 0.0 <= res["success_rate_any"] <= 1.0
     assert res["success_rate"] == res["success_rate_any"]  # episodes end at success (eval.end_at_success)
-    assert res["success_rate_last_step"] <= res["success_rate_any"]
+    assert "success_rate_last_step" not in res  # no step after a success to score
     assert res["episodes"] == 4 and len(res["per_episode"]) == 4
     assert 0.0 < res["seconds_per_episode"] < 60.0  # two waves of two 12-step episodes
     assert all(e["length"] == 12 for e in res["per_episode"])
@@ -62,11 +63,53 @@ def test_an_episode_that_succeeds_and_undoes_it_counts_by_the_configured_definit
     traj = TensorDict({"next": {"success": success, "reward": torch.ones(8, 1),
                                 "done": torch.zeros(8, 1, dtype=torch.bool)}}, batch_size=[8])
     rec = Evaluator._episode_record(traj, end=7, wave=0, copy=1, wave_seed=50, end_at_success=end_at_success)
-    assert rec["seed"] == 51 and rec["success_any"] and not rec["success_last_step"]
+    assert rec["seed"] == 51 and rec["success_any"]
     if end_at_success:
         assert rec["success"] and rec["length"] == 4 and rec["return"] == 4.0  # cut at the first success
     else:
         assert not rec["success"] and rec["length"] == 8 and rec["return"] == 8.0
+
+
+class _SucceedAfter(Transform):
+    """Reports success from the k-th step of each episode on (and counts every step it sees)."""
+
+    def __init__(self, k: int) -> None:
+        super().__init__()
+        self.k, self.t, self.steps = k, 0, 0
+
+    def _step(self, tensordict, next_tensordict):
+        self.t += 1
+        self.steps += 1
+        next_tensordict.set("success", torch.full_like(next_tensordict.get("success"), self.t >= self.k))
+        return next_tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        self.t = 0
+        return tensordict_reset
+
+
+def _succeeding_env(k: int, counters: list):
+    env = make_env(TASK, observations=("agent_pos",))
+    counter = _SucceedAfter(k)
+    counters.append(counter)
+    env.append_transform(counter)
+    return env
+
+
+@pytest.mark.parametrize("end_at_success", [True, False])
+def test_episodes_stop_at_success_and_the_rollout_with_them(end_at_success):
+    counters = []
+    cfg = EvalConfig(episodes=4, n_envs=2, max_steps=60, save_video=False, end_at_success=end_at_success)
+    with Evaluator(functools.partial(_succeeding_env, 6, counters), cfg) as ev:
+        res = ev(_policy(0.0))
+    lengths = [e["length"] for e in res["per_episode"]]
+    assert res["success_rate"] == 1.0
+    steps = sum(c.steps for c in counters)
+    if end_at_success:
+        assert lengths == [6] * 4 and res["episode_length_mean"] == 6
+        assert steps <= 4 * Evaluator.CHUNK_FRAMES < 4 * 60  # the collector stopped after one batch per wave
+    else:
+        assert lengths == [60] * 4 and res["success_rate_last_step"] == 1.0 and steps >= 4 * 60
 
 
 def test_episodes_are_the_same_for_different_policies(tmp_path):

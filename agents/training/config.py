@@ -186,9 +186,10 @@ class EvalConfig:
     """base seed of the evaluation episodes (kept far from training seeds)."""
     end_at_success: bool = _runtime(True)
     """an episode ends at its first success, so ``success_rate`` counts the episodes that reach the goal within
-    ``max_steps`` (DP3's MetaWorld count). One definition for every suite: MetaWorld's own scripted policies often
-    succeed and then undo it (docs/data.md), so success at the last step is no measure there. False: success at
-    the last of ``max_steps`` steps (DP3's Adroit count); ``success_rate_last_step`` is recorded either way."""
+    ``max_steps`` (DP3's MetaWorld count), and a solved episode costs only its steps to success. One definition
+    for every suite: MetaWorld's own scripted policies often succeed and then undo it (docs/data.md), so success
+    at the last step is no measure there. False: every episode runs ``max_steps`` steps and success is scored at
+    the last one (DP3's Adroit count; recorded as ``success_rate_last_step`` too)."""
 
     def __post_init__(self) -> None:
         for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps"):

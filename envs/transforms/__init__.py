@@ -1,8 +1,10 @@
-"""Point-cloud processing as TorchRL transforms: depth -> cloud -> crop -> FPS, and a voxel-grid helper."""
+"""TorchRL transforms: point-cloud processing (depth -> cloud -> crop -> FPS), a voxel-grid helper, and ending
+episodes at success."""
 
 from envs.transforms.fused import FusedPointCloud
 from envs.transforms.fps import FarthestPointSample, farthest_point_sample, fps_indices_torch
 from envs.transforms.point_cloud import CropPointCloud, DepthToPointCloud
+from envs.transforms.terminate_on_success import TerminateOnSuccess
 from envs.transforms.voxel import voxelize
 
 __all__ = [
@@ -10,6 +12,7 @@ __all__ = [
     "DepthToPointCloud",
     "FarthestPointSample",
     "FusedPointCloud",
+    "TerminateOnSuccess",
     "farthest_point_sample",
     "fps_indices_torch",
     "voxelize",
