@@ -2,11 +2,14 @@
 ``storage/`` TensorDict memory map and a ``metadata.json`` with a column manifest and a checksum.
 
 Both caches are written to a hidden temp folder beside the target and renamed into place, and checked the same
-way when opened; errors name the damaged file and say how to rebuild (``hint``).
+way when opened; errors (:class:`DamagedCacheError`, :class:`MissingCacheFileError`: one line from a recipe) name
+the damaged file and say how to rebuild (``hint``). A full disk while writing one removes the temp folder and
+says so (:func:`disk_full_error`).
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -23,6 +26,29 @@ from tensordict import TensorDict, TensorDictBase
 
 STORAGE_DIR = "storage"
 METADATA_FILE = "metadata.json"
+
+
+class CacheError(Exception):
+    """A cache folder that cannot be used as it is; the message names the file and says how to rebuild. The recipes
+    print it as one line (``agents.training.user_errors``)."""
+
+
+class DamagedCacheError(CacheError, ValueError):
+    """A cache file is truncated, garbled (checksum) or unreadable."""
+
+
+class MissingCacheFileError(CacheError, FileNotFoundError):
+    """A file of a cache folder is missing."""
+
+
+def disk_full_error(err: BaseException, what: str, target: Path) -> OSError | None:
+    """For an ``OSError`` of a full disk (or quota) raised while writing the cache ``target``: an ``OSError`` (same
+    errno) saying so; None for any other error."""
+    if not (isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)):
+        return None
+    return OSError(err.errno, f"the disk is full: could not write the {what} {target}; nothing was cached (the "
+                              f"partial folder is removed). Free some space or point RL4D_CACHE at a disk with room, "
+                              "then run again")
 
 
 def config_hash(config: dict) -> str:
@@ -56,7 +82,7 @@ def check_column_checksums(path: Path, data: TensorDictBase, metadata: dict, wha
     actual = column_checksums(data)
     bad = sorted(k for k in set(actual) | set(recorded) if actual.get(k) != recorded.get(k))
     if bad:
-        raise ValueError(
+        raise DamagedCacheError(
             f"{what} storage {path / STORAGE_DIR}: column(s) {bad} do not match their checksums in "
             f"{path / METADATA_FILE} (garbled data); {hint}"
         )
@@ -86,14 +112,14 @@ def read_metadata(
     ``what`` names the cache in messages (``"demo"``), ``hint`` says how to rebuild."""
     meta_file = path / METADATA_FILE
     if not meta_file.is_file():
-        raise FileNotFoundError(f"{what} metadata {meta_file} is missing; {hint}")
+        raise MissingCacheFileError(f"{what} metadata {meta_file} is missing; {hint}")
     try:
         metadata = json.loads(meta_file.read_text())
         parsed = parse(metadata)
     except (ValueError, KeyError, TypeError) as err:
-        raise ValueError(f"{what} metadata {meta_file} is unreadable ({err}); {hint}") from err
+        raise DamagedCacheError(f"{what} metadata {meta_file} is unreadable ({err}); {hint}") from err
     if metadata.get("format_version") != format_version:
-        raise ValueError(
+        raise DamagedCacheError(
             f"{meta_file} has format_version {metadata.get('format_version')}, this rl4d reads {format_version};"
             f" {hint}"
         )
@@ -106,23 +132,23 @@ def open_storage(path: Path, columns: dict, what: str, hint: str) -> TensorDictB
     for key, col in columns.items():
         file = storage / col["file"]
         if not file.is_file():
-            raise FileNotFoundError(f"{what} column {key!r}: file {file} is missing; {hint}")
+            raise MissingCacheFileError(f"{what} column {key!r}: file {file} is missing; {hint}")
         size = file.stat().st_size
         if size != col["bytes"]:
-            raise ValueError(
+            raise DamagedCacheError(
                 f"{what} column {key!r}: file {file} has {size} bytes, expected {col['bytes']} (truncated?); "
                 f"{hint}"
             )
     try:
         return TensorDict.load_memmap(storage)
     except Exception as err:
-        raise ValueError(f"{what} storage {storage} cannot be opened ({err}); {hint}") from err
+        raise DamagedCacheError(f"{what} storage {storage} cannot be opened ({err}); {hint}") from err
 
 
 def check_checksum(path: Path, actual: str, metadata: dict, what: str, hint: str) -> None:
     """Raise ``ValueError`` when ``actual`` differs from the checksum recorded in the metadata."""
     if actual != metadata.get("checksum"):
-        raise ValueError(
+        raise DamagedCacheError(
             f"{what} storage {path / STORAGE_DIR} does not match the checksum in {path / METADATA_FILE} "
             f"(garbled data); {hint}"
         )

@@ -51,6 +51,7 @@ from envs.cache_files import (
     column_checksums,
     column_manifest,
     config_hash,
+    disk_full_error,
     open_storage,
     publish_folder,
     read_metadata,
@@ -434,6 +435,11 @@ def collect_demos(
             raise
         raise RuntimeError(f"the demo folder being written, {tmp}, was deleted during the collection (was the cache "
                            f"{task_dir.parent} removed?); nothing was cached, run again") from err
+    except OSError as err:
+        full = disk_full_error(err, "demo cache", target)
+        if full is None:
+            raise
+        raise full from err
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
         if made_task_dir and task_dir.is_dir() and not any(task_dir.iterdir()):

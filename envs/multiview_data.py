@@ -18,7 +18,8 @@ metric z-depth (0 = no geometry; MetaWorld's far floor/skybox is real geometry u
 Cache: ``<demo cache root>/<task with / -> __>/multiview-<key>/`` (``storage/`` memory map + ``metadata.json``),
 the key hashing task, views, image size, camera ranges, number of states, seed, the demos' own cache key and the
 format version. Written to a hidden temp folder and renamed into place; damaged files raise errors naming the file
-and how to rebuild.
+and how to rebuild. ``metadata.json`` holds a SHA-256 of every column, checked on every load like the demo cache's
+(folders written before carry one over the small columns and the first state's images, which is what they check).
 """
 
 from __future__ import annotations
@@ -43,8 +44,11 @@ from envs.cache_files import (
     METADATA_FILE,  # noqa: F401 - re-exported: envs.multiview_data.METADATA_FILE
     STORAGE_DIR,
     check_checksum,
+    check_column_checksums,
+    column_checksums,
     column_manifest,
     config_hash,
+    disk_full_error,
     open_storage,
     publish_folder,
     read_metadata,
@@ -228,11 +232,13 @@ class MultiViewRenderer:
 
 # ---------------------------------------------------------------------------------------------------- dataset
 def _rebuild_hint(path: Path) -> str:
-    return f"rebuild it with build_multiview_dataset(..., rebuild=True) or delete {path}"
+    return (f"rebuild it with --data.rebuild True in recipes/diffuview_pretrain.py (build_multiview_dataset(..., "
+            f"rebuild=True) in Python) or delete {path}")
 
 
 def _checksum(store: TensorDictBase) -> str:
-    """SHA-256 over the small columns and the first state's images (cheap; file sizes catch truncation)."""
+    """The checksum of folders written before per-column checksums: the small columns and the first state's
+    images (kept so older rl4d versions still read new folders)."""
     small = [store.get(key) for key in ("episode", "step", "intrinsics", "extrinsics")]
     return tensors_sha256(small + [store.get(key)[0] for key in ("rgb", "depth")])
 
@@ -274,7 +280,9 @@ class MultiViewDataset:
                 f"multi-view storage {path / STORAGE_DIR} has shape {list(store.batch_size)}, metadata says "
                 f"{shape}; {hint}"
             )
-        if verify:
+        if verify and "column_checksums" in metadata:
+            check_column_checksums(path, store, metadata, "multi-view", hint)
+        elif verify:
             check_checksum(path, _checksum(store), metadata, "multi-view", hint)
         return cls(path, store, metadata)
 
@@ -624,9 +632,15 @@ def build_multiview_dataset(
             "generation": stats,
             "columns": columns,
             "checksum": _checksum(store),
+            "column_checksums": column_checksums(store),
         }
         del store
         publish_folder(tmp, target, metadata, MultiViewDataset.load)
+    except OSError as err:
+        full = disk_full_error(err, "multi-view cache", target)
+        if full is None:
+            raise
+        raise full from err
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return MultiViewDataset.load(target)

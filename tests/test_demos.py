@@ -9,7 +9,9 @@ from pathlib import Path
 
 import pytest
 import torch
+from _faults import full_disk_at
 
+from agents.training.user_errors import is_run_failure, is_user_error
 from envs import demos
 from envs.demos import DemoDataset, collect_demos, replay_episode
 from envs.window_sampler import WindowSampler
@@ -279,8 +281,9 @@ def test_every_column_is_checksummed(state_demos, tmp_path):
     pos_file = path / "storage" / "agent_pos.memmap"
     size = pos_file.stat().st_size
     pos_file.write_bytes(torch.full((size // 4,), 1e6, dtype=torch.float32).numpy().tobytes())
-    with pytest.raises(ValueError, match=r"column\(s\) \['agent_pos'\] do not match.*--data\.rebuild True"):
+    with pytest.raises(ValueError, match=r"column\(s\) \['agent_pos'\] do not match.*--data\.rebuild True") as e:
         DemoDataset.load(path)
+    assert is_user_error(e.value)  # a recipe prints it as one line, exit 2
     legacy = {k: v for k, v in meta.items() if k != "column_checksums"}  # a cache written before this check
     (path / "metadata.json").write_text(json.dumps(legacy))
     assert len(DemoDataset.load(path)) == len(state_demos)  # checked as before: episode, step and action
@@ -300,3 +303,15 @@ def test_a_killed_collections_temp_folder_is_removed_and_failures_leave_no_folde
     with pytest.raises(Exception, match="hammr"):
         collect_demos("metaworld/hammr", 1, cache_dir=tmp_path / "other", progress=False)
     assert not (tmp_path / "other" / "metaworld__hammr").exists()
+
+
+def test_a_full_disk_while_caching_demos_leaves_nothing_and_says_so(tmp_path, monkeypatch):
+    kwargs = {"seed": 3, "env_kwargs": {**STATE_KWARGS, "max_episode_steps": 65}, "cache_dir": tmp_path,
+              "progress": False}
+    full_disk_at("metadata.json", monkeypatch)
+    with pytest.raises(OSError, match=r"the disk is full: could not write the demo cache .*nothing was cached") as e:
+        collect_demos(TASK, 1, **kwargs)
+    assert is_run_failure(e.value)  # a recipe prints it as one line, exit 1
+    assert not (tmp_path / TASK.replace("/", "__")).exists()  # no torn folder, no temp folder
+    monkeypatch.undo()
+    assert collect_demos(TASK, 1, **kwargs).num_episodes == 1

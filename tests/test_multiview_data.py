@@ -227,6 +227,40 @@ def test_cache_reuse_and_corruption(dataset, demos, cache, tmp_path):
         MultiViewDataset.load(folder)
 
 
+def test_every_column_is_checksummed(dataset, tmp_path):
+    """A later state's depth overwritten at the same file size (beyond what the old checksum covered) is caught."""
+    from agents.training.user_errors import is_user_error
+
+    folder = tmp_path / "copy"
+    shutil.copytree(dataset.path, folder)
+    meta = json.loads((folder / "metadata.json").read_text())
+    assert set(meta["column_checksums"]) == set(meta["columns"])
+    depth_file = folder / "storage" / meta["columns"]["depth"]["file"]
+    raw = bytearray(depth_file.read_bytes())
+    raw[-64:] = np.full(16, 1e6, dtype=np.float32).tobytes()  # the last state's last view
+    depth_file.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match=r"column\(s\) \['depth'\] do not match.*--data\.rebuild True") as e:
+        MultiViewDataset.load(folder)
+    assert is_user_error(e.value)
+    legacy = {k: v for k, v in meta.items() if k != "column_checksums"}  # a folder written before this check
+    (folder / "metadata.json").write_text(json.dumps(legacy))
+    assert len(MultiViewDataset.load(folder)) == len(dataset)  # checked as before (the first state only)
+
+
+def test_a_full_disk_while_caching_views_leaves_nothing_and_says_so(demos, tmp_path, monkeypatch):
+    from _faults import full_disk_at
+
+    from agents.training.user_errors import is_run_failure
+
+    full_disk_at("metadata.json", monkeypatch)
+    with pytest.raises(OSError, match=r"the disk is full: could not write the multi-view cache .*nothing") as e:
+        build_multiview_dataset(TASK, demos=demos, cache_dir=tmp_path, **ARGS)
+    assert is_run_failure(e.value)
+    assert not any((tmp_path / TASK.replace("/", "__")).iterdir())  # no torn folder, no temp folder
+    monkeypatch.undo()
+    assert len(build_multiview_dataset(TASK, demos=demos, cache_dir=tmp_path, **ARGS)) == ARGS["num_states"]
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [

@@ -1,7 +1,7 @@
 """Errors the user can fix (a bad flag, a wrong run dir, a damaged file), and the recipes' command-line wrapper.
 
 A recipe ends with ``if __name__ == "__main__": run_cli(main)``. Called that way, a :class:`UserError` (or an
-unknown task name from ``envs.tasks``) is printed as one ``error: ...`` line on stderr and the process exits with
+unknown task name from ``envs.tasks``, or a damaged cache folder from ``envs.cache_files``) is printed as one ``error: ...`` line on stderr and the process exits with
 status 2, like a bad flag does; a :class:`RunFailure` (something outside the program stopped the run: a full disk,
 a killed worker process) is one line too, with status 1; Ctrl-C exits with status 130 after the trainer said what it
 saved. Everything else is a bug and keeps its traceback. Called from Python (``main(argv)``), the exceptions
@@ -46,10 +46,11 @@ def is_run_failure(err: BaseException) -> bool:
 
 
 def is_user_error(err: BaseException) -> bool:
-    """True for :class:`UserError` and the env registry's unknown-task error."""
+    """True for :class:`UserError`, the env registry's unknown-task error and a damaged or incomplete cache."""
+    from envs.cache_files import CacheError
     from envs.tasks import UnknownTaskError
 
-    return isinstance(err, (UserError, UnknownTaskError))
+    return isinstance(err, (UserError, UnknownTaskError, CacheError))
 
 
 def _one_line(err: BaseException) -> str:
