@@ -54,6 +54,11 @@ def paper() -> DP4MetaWorldConfig:
     )
 
 
+def restore_agent(cfg, shapes, action_dim: int):
+    """``agents.restore.restore_policy``'s builder: the agent of a saved run (its task's workspace box bound)."""
+    return dp4_agent_parts(cfg.model, shapes, action_dim, task_box=get_task(cfg.task).workspace_box)
+
+
 def main(argv=None) -> dict:
     cfg = parse_config(DP4MetaWorldConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
     cfg = resolve_run(cfg, suite="metaworld")

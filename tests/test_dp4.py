@@ -256,5 +256,9 @@ def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
     assert summary["timings"]["train_and_eval_s"] > 0
     metrics = (run_dir / "metrics.jsonl").read_text()
     assert "loss_gaussian_rgb" in metrics and "loss_dynamics_rgb" in metrics
+    from agents import load_policy  # a DP4 run restores (recipe restore_agent) and drives an env
+
+    deployed = load_policy(run_dir)
+    assert deployed.config.agent == "dp4" and deployed.point_cloud_rgb
     config = json.loads((run_dir / "config.json").read_text())  # the main job's defaults: clock input, DART demos
     assert config["model"]["clock_key"] == "episode_progress" and config["data"]["action_noise"] == 0.05
