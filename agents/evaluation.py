@@ -123,12 +123,17 @@ class Evaluator:
             horizon wrapper); identity when None. The policy's ``reset()`` (if any) is called before each wave,
             and the envs carry ``is_init`` (an ``InitTracker`` is appended when missing).
         device: device of the policy (the envs stay on their own device).
+        progress: a tqdm bar on stderr, updated after each wave (episodes done, successes so far).
+
+    A ``ParallelEnv`` worker that dies mid-evaluation raises :class:`agents.env_workers.EnvWorkerDied` naming it;
+    after any failure the env copies are dropped (and rebuilt by the next call).
     """
 
     def __init__(self, env_factory: Callable[[], EnvBase], cfg: EvalConfig, out_dir: str | Path | None = None,
                  policy_factory: Callable[[nn.Module], Any] | None = None,
-                 device: str | torch.device | None = None) -> None:
+                 device: str | torch.device | None = None, progress: bool = False) -> None:
         self.cfg = cfg
+        self.progress = progress
         factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
                    if cfg.camera_shift_deg else env_factory)
         self.env_factory = functools.partial(_consecutive_seeds_env, factory, end_at_success=cfg.end_at_success)
@@ -155,6 +160,14 @@ class Evaluator:
             self._env.close()
         self._env = None
 
+    def _discard_env(self) -> None:
+        """Drop env copies a failure may have left half shut down (TorchRL's own shutdown may already have run)."""
+        try:
+            self.close()
+        except Exception as err:  # noqa: BLE001 - the env is broken either way; the caller raises the cause
+            log.debug("closing the failed evaluation env: %s", err)
+        self._env = None
+
     def __enter__(self) -> Evaluator:
         return self
 
@@ -169,6 +182,9 @@ class Evaluator:
         excluded), i.e. per episode when ``n_envs`` is 1: the inference-time column of DP4's ablation.
         """
         from torchrl.collectors import Collector
+        from tqdm.auto import tqdm
+
+        from agents.env_workers import dead_worker_error, worker_processes
 
         cfg, env = self.cfg, self.env
         policy = self.policy_factory(model) if self.policy_factory is not None else model
@@ -181,11 +197,16 @@ class Evaluator:
         episodes: list[dict[str, Any]] = []
         video = None
         waves, rollout_s = cfg.episodes // n, 0.0
+        what = "evaluation" if step is None else f"evaluation at step {step}"
+        bar = tqdm(total=cfg.episodes, desc="eval" if step is None else f"eval step {step}", unit="ep",
+                   disable=not self.progress, dynamic_ncols=True)
+        workers = []
         try:
             iterator = iter(collector)
             for wave in range(waves):
                 wave_seed = cfg.seed + wave * n  # copy j: wave_seed + j (see _ConsecutiveSeeds)
                 collector.set_seed(wave_seed)
+                workers = worker_processes(env)  # started by now; TorchRL drops its list when one dies
                 collector.reset()
                 if hasattr(policy, "reset"):
                     policy.reset()
@@ -198,7 +219,16 @@ class Evaluator:
                                                          end_at_success=cfg.end_at_success))
                 if wave == 0 and cfg.save_video and self.out_dir is not None:
                     video = self._save_first_video(rollout[0], episodes[-n]["length"] - 1, step)
+                bar.update(n)
+                bar.set_postfix(success=f"{sum(e['success'] for e in episodes)}/{len(episodes)}")
+        except Exception as err:
+            self._discard_env()
+            died = dead_worker_error(workers, f"{what} (wave {len(episodes) // n + 1} of {waves})", err)
+            if died is not None:
+                raise died from err
+            raise
         finally:
+            bar.close()
             collector.shutdown(close_env=False)
             del collector
         self._calls += 1

@@ -310,7 +310,8 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     eval_obs = _env_observations(policy.obs_encoder.obs_keys, with_pixels=cfg.eval.save_video)
     env_factory = functools.partial(make_env, cfg.task, **env_kwargs(cfg, eval_obs))
     evaluator = Evaluator(env_factory, cfg.eval, out_dir=run_dir / "eval",
-                          policy_factory=RecedingHorizonPolicy.from_policy, device=device)
+                          policy_factory=RecedingHorizonPolicy.from_policy, device=device,
+                          progress=cfg.train.progress_bar)
     evaluate = EvaluationWithPictures(evaluator, run_dir, title=f"{cfg.agent} {cfg.task} seed {cfg.train.seed}",
                                       hook=parts.on_evaluation and functools.partial(
                                           parts.on_evaluation, run_dir, policy, parts.loss, sampler))

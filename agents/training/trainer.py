@@ -18,7 +18,9 @@ killed-and-resumed run bitwise equal to an uninterrupted one on CPU.
 Resuming checks the checkpoint before ``config.json`` is rewritten, falls back past damaged checkpoints, drops the
 ``metrics.jsonl`` / ``evals.jsonl`` records past the checkpoint's step (the resumed run writes them again) and
 carries the wall time on (``elapsed_s``). Ctrl-C finishes the current step, saves a checkpoint and prints the
-command that resumes (``interrupt.py``).
+command that resumes (``interrupt.py``). An evaluation that fails (e.g. an env worker killed) saves a checkpoint of
+its step marked for evaluation too, so the resume evaluates it first; a failure outside the program
+(``RunFailure``) is re-raised as one line saying so, anything else keeps its traceback after that line.
 """
 from __future__ import annotations
 
@@ -49,7 +51,7 @@ from agents.training.ema import EMA
 from agents.training.interrupt import StepBoundaryInterrupt, TrainingInterrupted, resume_command
 from agents.training.logger import RunLogger, drop_records_after
 from agents.training.run_dir import hold_run_dir_lock
-from agents.training.user_errors import ConfigError
+from agents.training.user_errors import ConfigError, RunFailure, is_run_failure
 
 __all__ = ["NonFiniteLossError", "Trainer", "apply_num_threads", "make_adamw", "resolve_device", "seed_everything"]
 
@@ -219,7 +221,7 @@ class Trainer:
         save_config(self.config, self.run_dir)
         self._fit_started = time.perf_counter()
         if self._eval_pending:  # interrupted during this step's evaluation last time
-            self.run_evaluation()
+            self._evaluate_or_save()
             self._eval_pending = False
         if self.step >= self.total_steps:
             print(f"[rl4d] {self.agent}: run already complete at step {self.step}", flush=True)
@@ -243,7 +245,7 @@ class Trainer:
                             bar.set_postfix(loss=f"{metrics.get('loss', float('nan')):.4g}")
                     if final or (self.cfg.eval_every and self.step % self.cfg.eval_every == 0):
                         self._evaluating = True
-                        self.run_evaluation()
+                        self._evaluate_or_save()
                         self._evaluating = False
                     if final or self.step % self.cfg.checkpoint_every == 0:
                         with interrupt.step():
@@ -257,6 +259,23 @@ class Trainer:
         finally:
             bar.close()
         return {"step": self.step, **self.last_metrics, **{f"eval/{k}": v for k, v in self.last_eval.items()}}
+
+    def _evaluate_or_save(self) -> None:
+        """:meth:`run_evaluation`; when it fails, first a checkpoint of this step marked ``eval_pending`` (unless
+        one is on disk), so that nothing trained is lost and the resume evaluates this step first."""
+        try:
+            self.run_evaluation()
+        except Exception as err:
+            latest = self.checkpoints.latest()
+            if latest is None or read_checkpoint_meta(latest)["step"] != self.step:
+                latest = self.save_checkpoint(eval_pending=True)
+            note = (f"checkpoint {latest} (step {self.step}) is saved and its evaluation runs first when resumed: "
+                    f"{resume_command()}")
+            if is_run_failure(err):
+                raise RunFailure(f"{' '.join(str(err).split())}; {note}") from err
+            print(f"[rl4d] evaluation at step {self.step} failed ({type(err).__name__}); {note}",
+                  file=sys.stderr, flush=True)
+            raise
 
     def _interrupted(self, torn: bool) -> TrainingInterrupted:
         """After Ctrl-C: save a checkpoint of the current step unless it exists or the state may be mid-step;
