@@ -40,7 +40,8 @@ from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, Transform
 
 from agents.training.config import EvalConfig
 
-__all__ = ["Evaluator", "evaluate_policy", "make_shifted_env", "save_video", "summarize_runs"]
+__all__ = ["Evaluator", "best_k_label", "evaluate_policy", "make_shifted_env", "metric_scale", "results_table",
+           "save_video", "summarize_runs"]
 
 log = logging.getLogger(__name__)
 
@@ -401,21 +402,43 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
     return result
 
 
+def metric_scale(metric: str) -> tuple[float, str]:
+    """``(factor, unit)`` a metric is shown with: success rates in percent, ``seconds_*`` in seconds, anything
+    else (returns, lengths) as stored without a unit."""
+    if metric.startswith("success"):
+        return 100.0, "%"
+    if metric.startswith("seconds"):
+        return 1.0, "s"
+    return 1.0, ""
+
+
+def best_k_label(result: Mapping[str, Any]) -> str:
+    """``mean of best K`` for the K actually averaged: a run with fewer evaluations than ``best_k`` averages all
+    it has, and the label then says so (e.g. ``mean of best 1 (of 3 asked; ...)``)."""
+    k = result["best_k"]
+    used = sorted({int(r["best_k_used"]) for r in result.get("runs", [])}) or [k]
+    if used == [k]:
+        return f"mean of best {k}"
+    span = str(used[0]) if len(used) == 1 else f"{used[0]}-{used[-1]}"
+    return f"mean of best {span} (of {k} asked; runs with fewer evaluations average all they have)"
+
+
 def results_table(result: Mapping[str, Any]) -> str:
-    """Markdown table of :func:`summarize_runs` output (success rates in percent, other metrics as stored)."""
+    """Markdown table of :func:`summarize_runs` output (success rates in percent, seconds in s, other metrics as
+    stored; see :func:`metric_scale`)."""
     groups = result["groups"]
     if not groups:
         return "(no runs)"
     keys = [k for k in groups[0] if k not in _SUMMARY_FIELDS]
-    k = result["best_k"]
     wall = any(g.get("wall_min_mean") is not None for g in groups)
-    rate = result["metric"].startswith("success")  # rates print in percent; other metrics (returns) as they are
-    unit = " (%)" if rate else ""
-    header = [*keys, "seeds", f"final {result['metric']}{unit}", f"mean of best {k}{unit}", f"per-seed final{unit}"]
+    factor, unit_name = metric_scale(result["metric"])
+    unit = f" ({unit_name})" if unit_name else ""
+    header = [*keys, "seeds", f"final {result['metric']}{unit}", f"{best_k_label(result)}{unit}",
+              f"per-seed final{unit}"]
     header += ["wall time per seed (min)"] if wall else []
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for g in groups:
-        fmt = (lambda x: f"{100 * x:.1f}") if rate else (lambda x: f"{x:.1f}")
+        fmt = lambda x: f"{factor * x:.1f}"
         cells = [
             *(str(g[c]) for c in keys), str(len(g["seeds"])),
             f"{fmt(g['final_mean'])} ± {fmt(g['final_std'])}", f"{fmt(g['best_k_mean'])} ± {fmt(g['best_k_std'])}",

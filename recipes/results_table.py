@@ -19,11 +19,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.evaluation import results_table, summarize_runs  # noqa: E402
+from agents.evaluation import metric_scale, results_table, summarize_runs  # noqa: E402
 
 
 def plot_groups(result: dict, path: str | Path) -> Path:
-    """Bar chart of ``summarize_runs`` groups: x = task, one bar per agent (final success, mean +- std over seeds)."""
+    """Bar chart of ``summarize_runs`` groups: x = task, one bar per agent (the final metric, mean +- std over
+    seeds), on the metric's own scale (``metric_scale``: success in percent up to 100, seconds in s, ...)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -31,6 +32,7 @@ def plot_groups(result: dict, path: str | Path) -> Path:
     import numpy as np
 
     groups = result["groups"]
+    factor, unit = metric_scale(result["metric"])
     tasks = sorted({g["task"] for g in groups})
     agents = sorted({g["agent"] for g in groups})
     width = 0.8 / len(agents)
@@ -41,14 +43,16 @@ def plot_groups(result: dict, path: str | Path) -> Path:
             if g is None:
                 continue
             x = j + (i - (len(agents) - 1) / 2) * width
-            ax.bar(x, 100 * g["final_mean"], width * 0.9, yerr=100 * g["final_std"] if len(g["seeds"]) > 1 else None,
+            ax.bar(x, factor * g["final_mean"], width * 0.9,
+                   yerr=factor * g["final_std"] if len(g["seeds"]) > 1 else None,
                    capsize=3, color=f"C{i}", label=agent if j == 0 else None)
-            vals = 100 * np.asarray(g["per_seed_final"])
+            vals = factor * np.asarray(g["per_seed_final"])
             ax.scatter(np.full(len(vals), x), vals, s=10, color="black", zorder=3)
     ax.set_xticks(range(len(tasks)))
     ax.set_xticklabels([t.split("/")[-1] for t in tasks])
-    ax.set_ylabel(f"final {result['metric']} (%)")
-    ax.set_ylim(0, 105)
+    ax.set_ylabel(f"final {result['metric']}" + (f" ({unit})" if unit else ""))
+    if unit == "%":
+        ax.set_ylim(0, 105)
     ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
     path = Path(path)
@@ -67,7 +71,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--group_by", nargs="+", default=["agent", "task"],
                     help="config keys (dotted) that define a row, e.g. agent task model.world_model")
     ap.add_argument("--out_dir", default=None, help="also write results.json / results.md here")
-    ap.add_argument("--plot", default=None, help="also save a bar chart (PNG) of the final success per task/agent")
+    ap.add_argument("--plot", default=None, help="also save a bar chart (PNG) of the final metric per task/agent")
     args = ap.parse_args(argv)
     if args.plot and not {"agent", "task"} <= set(args.group_by):
         raise SystemExit(f"error: --plot draws one bar per agent and task; --group_by {' '.join(args.group_by)} "
