@@ -18,9 +18,8 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from agents.normalizer import MinMaxNormalizer
+from agents.unet_diffusion import PREDICTION_TYPES
 from encoders.observation import ObservationEncoder
-
-PREDICTION_TYPES = ("epsilon", "sample")
 
 
 class DiffusionPolicy(nn.Module):

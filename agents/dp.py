@@ -6,15 +6,14 @@ Same parts as :mod:`agents.dp3`, with the point-cloud encoder swapped for :class
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
-from agents.diffusion_policy import DiffusionPolicy
 from agents.dp3 import obs_shapes, state_encoders
-from agents.losses.diffusion_loss import DiffusionLoss
-from agents.normalizer import MinMaxNormalizer
-from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
-from encoders.clock import clock_keys
-from encoders.image import ImageEncoder
-from encoders.observation import ObservationEncoder
+from agents.unet_diffusion import check_unet_diffusion_config
+
+if TYPE_CHECKING:  # the builder imports the networks: DPConfig (and a recipe's --help) stays torch-free
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.losses.diffusion_loss import DiffusionLoss
 
 
 @dataclass
@@ -65,6 +64,13 @@ def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
                   batch_dims: int = 0) -> tuple[DiffusionPolicy, DiffusionLoss]:
     """Build a Diffusion Policy and its loss; ``obs_spec_or_shapes`` gives ``pixels`` ``(H, W, 3)`` or
     ``(V, H, W, 3)`` and ``agent_pos`` ``(S,)``. Fit normalisers with ``policy.fit_normalizers(demos)``."""
+    from agents.losses.diffusion_loss import DiffusionLoss
+    from agents.normalizer import MinMaxNormalizer
+    from agents.unet_diffusion import make_unet_diffusion_policy
+    from encoders.clock import clock_keys
+    from encoders.image import ImageEncoder
+    from encoders.observation import ObservationEncoder
+
     shapes = obs_shapes(obs_spec_or_shapes, [cfg.image_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     img, state = shapes[cfg.image_key], shapes[cfg.state_key]
     if len(img) not in (3, 4) or img[-1] != 3:

@@ -7,7 +7,7 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
     from agents.networks.conditional_unet1d import ConditionalUnet1D
     from agents.normalizer import MinMaxNormalizer
     from encoders.clock import ClockEncoder, clock_keys
-from encoders.observation import ObservationEncoder
+    from encoders.observation import ObservationEncoder
     from encoders.point_cloud import PointCloudEncoder
     from encoders.state import StateEncoder
 
@@ -26,15 +26,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
-from agents.diffusion_policy import DiffusionPolicy
-from agents.losses.diffusion_loss import DiffusionLoss
-from agents.normalizer import MinMaxNormalizer
-from agents.unet_diffusion import check_unet_diffusion_config, make_unet_diffusion_policy
-from encoders.clock import ClockEncoder, clock_keys
-from encoders.observation import ObservationEncoder
-from encoders.point_cloud import PointCloudEncoder
-from encoders.state import StateEncoder
+from agents.unet_diffusion import check_unet_diffusion_config
+
+if TYPE_CHECKING:  # the builders import the networks: DP3Config (and a recipe's --help) stays torch-free
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.losses.diffusion_loss import DiffusionLoss
 
 
 @dataclass
@@ -104,6 +102,9 @@ def state_encoders(cfg, state_dim: int) -> dict:
     """The low-dimensional encoders of DP, DP3 and DP4: the state MLP under ``cfg.state_key`` and, when
     ``cfg.clock_key`` is set, a :class:`ClockEncoder` of the episode clock under it (not normalised: it is in
     [0, 1] already)."""
+    from encoders.clock import ClockEncoder
+    from encoders.state import StateEncoder
+
     encoders = {cfg.state_key: StateEncoder(state_dim, cfg.state_hidden_dims)}
     if cfg.clock_key is not None:
         encoders[cfg.clock_key] = ClockEncoder()
@@ -115,6 +116,13 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
     """Build a DP3 policy and its loss. ``obs_spec_or_shapes``: ``env.observation_spec`` or
     ``{"point_cloud": (N, 3 or 6), "agent_pos": (S,)}``; ``batch_dims``: env batch dims to drop from the spec.
     Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``."""
+    from agents.losses.diffusion_loss import DiffusionLoss
+    from agents.normalizer import MinMaxNormalizer
+    from agents.unet_diffusion import make_unet_diffusion_policy
+    from encoders.clock import clock_keys
+    from encoders.observation import ObservationEncoder
+    from encoders.point_cloud import PointCloudEncoder
+
     shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
     channels = 6 if cfg.use_pc_color else 3

@@ -22,23 +22,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
-import torch
-
-from agents.diffusion_policy import DiffusionPolicy
 from agents.dp3 import DP3Config, obs_shapes, state_encoders
 from agents.imitation import AgentParts
-from agents.losses.composite import AuxiliaryLoss, CompositeLoss
-from agents.losses.diffusion_loss import DiffusionLoss
-from agents.normalizer import MinMaxNormalizer
-from agents.unet_diffusion import make_unet_diffusion_policy
-from encoders.clock import clock_keys
-from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
-from encoders.point_cloud import PointCloudEncoder
-from world_models.deformation import DeformationMLP
-from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
-from world_models.gaussian_regressor import GaussianRegressor
+
+if TYPE_CHECKING:  # the builders import the networks: DP4Config (and a recipe's --help) stays torch-free
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.losses.dp4_loss import DP4Loss
+    from encoders.dp4_observation import DP4ObservationEncoder
+    from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
 
 WORLD_MODELS = ("none", "rgb", "rgbd", "rgbd_dynamics")
 NEVER = 2**62  # "dynamics_start_step" of the ablations without dynamics
@@ -114,19 +107,6 @@ class DP4Config(DP3Config):
         )
 
 
-class DP4Loss(CompositeLoss):
-    """:class:`CompositeLoss` (which passes ``set_step`` on to the world model, so its dynamics schedule follows
-    the trainer's step exactly, also after a resume) with a handle on the world-model loss."""
-
-    @property
-    def world_model(self) -> DynamicGaussianWorldModelLoss | None:
-        """The DGWM loss, or None for the ``"none"`` ablation."""
-        for aux in self.auxiliaries:
-            if isinstance(aux.loss_module, DynamicGaussianWorldModelLoss):
-                return aux.loss_module
-        return None
-
-
 def world_model_keys(cfg: DP4Config) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """``(extra obs keys, next_obs keys)`` the world model reads (both empty for ``world_model="none"``)."""
     if cfg.world_model == "none":
@@ -150,6 +130,15 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
         batch_dims: env batch dims to drop from a spec.
     Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``.
     """
+    from agents.losses.composite import AuxiliaryLoss
+    from agents.losses.diffusion_loss import DiffusionLoss
+    from agents.losses.dp4_loss import DP4Loss
+    from agents.normalizer import MinMaxNormalizer
+    from agents.unet_diffusion import make_unet_diffusion_policy
+    from encoders.clock import clock_keys
+    from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
+    from encoders.point_cloud import PointCloudEncoder
+
     shapes = obs_shapes(obs_spec_or_shapes, [cfg.point_cloud_key, cfg.state_key, *clock_keys(cfg)], batch_dims)
     pc_shape, state_shape = shapes[cfg.point_cloud_key], shapes[cfg.state_key]
     channels = 6 if cfg.use_pc_color else 3
@@ -181,6 +170,10 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
 def make_world_model_loss(cfg: DP4Config, encoder: DP4ObservationEncoder, action_dim: int,
                           box: tuple[Sequence[float], Sequence[float]]) -> DynamicGaussianWorldModelLoss:
     """The DGWM loss of an ablation mode, on the policy's own local (point) and global (voxel) encoders."""
+    from world_models.deformation import DeformationMLP
+    from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
+    from world_models.gaussian_regressor import GaussianRegressor
+
     local, glob = encoder.point_features(), encoder.global_encoder
     regressor = GaussianRegressor(local.point_dim, glob.feature_dim, box[0], box[1],
                                   hidden_dim=cfg.regressor_hidden_dim, num_layers=cfg.regressor_layers)
@@ -222,6 +215,8 @@ def save_world_model_preview(run_dir, policy, loss: DP4Loss, sampler, samples: i
     path (None without a world model)."""
     import shutil
 
+    import torch
+
     from world_models.preview_figure import save_preview_figure
 
     wm = loss.world_model
@@ -253,6 +248,15 @@ def dp4_agent_parts(model: DP4Config, shapes, action_dim: int, task_box) -> Agen
     keys = list(dict.fromkeys([*policy.obs_encoder.obs_keys, *extra]))
     return AgentParts(policy, loss, sampler_keys=keys, next_obs_keys=next_keys,
                       after_training=save_world_model_preview, on_evaluation=save_world_model_preview)
+
+
+def __getattr__(name: str):
+    """``DP4Loss`` lives in ``agents.losses.dp4_loss`` (it needs torch); it loads on first use from here too."""
+    if name == "DP4Loss":
+        from agents.losses.dp4_loss import DP4Loss
+
+        return DP4Loss
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = [

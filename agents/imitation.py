@@ -19,25 +19,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import torch
-from torch import nn
-
-from agents.evaluation import Evaluator, results_table, summarize_runs
-from agents.receding_horizon import RecedingHorizonPolicy
-from agents.training import (
-    ExperimentConfig,
-    RunLogger,
-    StepSeededBatches,
-    Trainer,
-    apply_num_threads,
-    config_to_dict,
-    resolve_device,
-    seed_everything,
-)
+from agents.training.config import ExperimentConfig
 from agents.training.run_dir import claim_run_dir
-from encoders.clock import clock_keys
+
+if TYPE_CHECKING:  # imported where a run starts: the configs (and a recipe's --help) stay torch-free
+    import torch
+    from torch import nn
 
 __all__ = [
     "AgentParts", "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
@@ -89,7 +78,7 @@ class DataConfig:
             raise ValueError(f"data.num_points must be >= 1, got {self.num_points}")
         if self.action_noise is not None and not self.action_noise >= 0:
             raise ValueError(f"data.action_noise must be >= 0, got {self.action_noise}")
-        from envs.imported_demos import parse_source
+        from envs.demo_sources import parse_source
 
         parse_source(self.source)  # ValueError for anything but expert / kind:PATH (the file is read at run time)
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
@@ -248,6 +237,7 @@ def run_imitation(
         data_keys: observation keys recorded in the demos (everything the agent or its world model reads);
             the model's ``clock_key`` (DP3/DP4 with the episode clock on) is added to them.
     """
+    from agents.training.trainer import resolve_device
     from envs.tasks import get_task
 
     get_task(cfg.task)  # an unknown task is a one-line error before any folder is made
@@ -259,6 +249,14 @@ def run_imitation(
 
 def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], data_keys: Sequence[str]
                  ) -> dict[str, Any]:
+    import torch
+
+    from agents.evaluation import Evaluator, results_table, summarize_runs
+    from agents.receding_horizon import RecedingHorizonPolicy
+    from agents.training import RunLogger, StepSeededBatches, Trainer, config_to_dict
+    from agents.training.trainer import apply_num_threads, resolve_device, seed_everything
+    from encoders.clock import clock_keys
+
     apply_num_threads(cfg.train)  # before demos, sampler and model: every stage runs with the configured threads
     cfg = with_default_action_noise(cfg)
     data_keys = tuple(dict.fromkeys([*data_keys, *clock_keys(cfg.model)]))

@@ -8,9 +8,14 @@ share the fields used here: ``horizon``, ``n_obs_steps``, ``n_action_steps``, ``
 
 from __future__ import annotations
 
-from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
-from agents.networks.conditional_unet1d import ConditionalUnet1D
-from encoders.observation import ObservationEncoder
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the builder imports them: the configs (and a recipe's --help) stay torch-free
+    from agents.diffusion_policy import DiffusionPolicy
+    from encoders.observation import ObservationEncoder
+
+PREDICTION_TYPES = ("epsilon", "sample")
+"""what the noise net predicts: the noise, or the clean action chunk (x0); ``DiffusionPolicy`` takes either."""
 
 
 def check_unet_diffusion_config(cfg) -> None:
@@ -33,6 +38,9 @@ def check_unet_diffusion_config(cfg) -> None:
 
 def make_unet_diffusion_policy(cfg, encoder: ObservationEncoder, action_dim: int) -> DiffusionPolicy:
     """A :class:`DiffusionPolicy` over ``encoder`` with a :class:`ConditionalUnet1D` noise net, both from ``cfg``."""
+    from agents.diffusion_policy import DiffusionPolicy
+    from agents.networks.conditional_unet1d import ConditionalUnet1D
+
     net = ConditionalUnet1D(
         action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
         fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,

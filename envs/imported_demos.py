@@ -28,22 +28,11 @@ from envs.cache_files import (
     remove_dead_temp_folders,
     temp_folder_for,
 )
+from envs.demo_sources import IMPORTERS, parse_source
 
 __all__ = ["IMPORTERS", "import_demos", "parse_source", "source_fingerprint", "write_imported_demos"]
 
 PROGRESS_KEY = "episode_progress"
-IMPORTERS: dict[str, str] = {"zarr": "envs.zarr_demos:import_zarr", "lerobot": "envs.lerobot_demos:import_lerobot"}
-"""``--data.source`` kinds -> ``module:function`` with the signature of :func:`envs.zarr_demos.import_zarr`."""
-
-
-def parse_source(source: str) -> tuple[str, Path] | None:
-    """``"zarr:PATH"`` / ``"lerobot:PATH"`` -> ``(kind, PATH)``; None for ``"expert"``; ValueError otherwise."""
-    if source == "expert":
-        return None
-    kind, sep, path = source.partition(":")
-    if not sep or kind not in IMPORTERS or not path:
-        raise ValueError(f"data.source must be 'expert' or one of {[k + ':PATH' for k in IMPORTERS]}, got {source!r}")
-    return kind, Path(path).expanduser()
 
 
 def import_demos(source: str, task: str, **kwargs):

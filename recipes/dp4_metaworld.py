@@ -22,7 +22,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from agents.dp4 import DATA_KEYS, DP4Config, dp4_agent_parts
 from agents.imitation import DataConfig, ImitationConfig, resolve_run, run_imitation
 from agents.training import EvalConfig, TrainConfig, parse_config
-from envs.tasks import get_task
 
 
 @dataclass
@@ -56,12 +55,16 @@ def paper() -> DP4MetaWorldConfig:
 
 def restore_agent(cfg, shapes, action_dim: int):
     """``agents.restore.restore_policy``'s builder: the agent of a saved run (its task's workspace box bound)."""
+    from envs.tasks import get_task
+
     return dp4_agent_parts(cfg.model, shapes, action_dim, task_box=get_task(cfg.task).workspace_box)
 
 
 def main(argv=None) -> dict:
     cfg = parse_config(DP4MetaWorldConfig, {"quick": quick, "paper": paper}, argv, default_preset="quick")
     cfg = resolve_run(cfg, suite="metaworld")
+    from envs.tasks import get_task  # the registry imports the simulators: only after --help is answered
+
     build_agent = functools.partial(dp4_agent_parts, task_box=get_task(cfg.task).workspace_box)
     return run_imitation(cfg, build_agent, data_keys=DATA_KEYS)
 
