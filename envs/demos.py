@@ -46,6 +46,7 @@ from tensordict.nn import TensorDictModuleBase
 from envs.cache_files import (
     METADATA_FILE,  # noqa: F401 - re-exported: envs.demos.METADATA_FILE
     STORAGE_DIR,
+    MissingCacheFileError,
     check_checksum,
     check_column_checksums,
     column_checksums,
@@ -433,8 +434,8 @@ def collect_demos(
     except FileNotFoundError as err:
         if tmp.exists():
             raise
-        raise RuntimeError(f"the demo folder being written, {tmp}, was deleted during the collection (was the cache "
-                           f"{task_dir.parent} removed?); nothing was cached, run again") from err
+        raise MissingCacheFileError(f"the demo folder being written, {tmp}, was deleted during the collection (was "
+                                    f"the cache {task_dir.parent} removed?); nothing was cached, run again") from err
     except OSError as err:
         full = disk_full_error(err, "demo cache", target)
         if full is None:

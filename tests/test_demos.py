@@ -315,3 +315,20 @@ def test_a_full_disk_while_caching_demos_leaves_nothing_and_says_so(tmp_path, mo
     assert not (tmp_path / TASK.replace("/", "__")).exists()  # no torn folder, no temp folder
     monkeypatch.undo()
     assert collect_demos(TASK, 1, **kwargs).num_episodes == 1
+
+
+def test_a_cache_deleted_during_the_collection_is_one_clear_error(tmp_path, monkeypatch):
+    import shutil
+
+    real = demos._collect_into
+
+    def collect_then_delete_the_cache(tmp, *args, **kwargs):
+        metadata = real(tmp, *args, **kwargs)
+        shutil.rmtree(tmp_path / "cache")  # the user removes the cache while the expert runs
+        return metadata
+
+    monkeypatch.setattr(demos, "_collect_into", collect_then_delete_the_cache)
+    with pytest.raises(FileNotFoundError, match=r"was deleted during the collection .*nothing was cached, run again") as e:
+        collect_demos(TASK, 1, seed=3, env_kwargs={**STATE_KWARGS, "max_episode_steps": 65},
+                      cache_dir=tmp_path / "cache", progress=False)
+    assert is_user_error(e.value)  # a recipe prints it as one line, exit 2
