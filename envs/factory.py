@@ -1,6 +1,6 @@
 """``make_env``: one call from a task name to a TorchRL env with RGB, depth, point cloud and camera matrices.
 
-Pipeline (all inside ``MujocoTaskEnv``'s step, for speed): simulator step -> one-pass RGB-D render of each view ->
+Pipeline (all inside ``MujocoTaskEnv``'s step, for speed; ManiSkill tasks: ``ManiSkillTaskEnv``, the same keys): simulator step -> one-pass RGB-D render of each view ->
 ``FusedPointCloud`` (valid pixels back-projected with cached rays, fused over views in the world frame, cropped to the
 task workspace box, FPS to N) -> only the keys asked for. The result is bit-identical to composing the public
 ``DepthToPointCloud`` -> ``CropPointCloud`` -> ``FarthestPointSample`` transforms on the base env (tested), which
@@ -14,6 +14,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.transforms import TransformedEnv
 
 from envs.cameras import as_camera_specs
+from envs.maniskill_env import ManiSkillTaskEnv
 from envs.mujoco_task_env import RENDER_KEYS, MujocoSim, MujocoTaskEnv
 from envs.tasks import get_task
 from envs.transforms import FusedPointCloud
@@ -32,6 +33,7 @@ def make_env(
     device="cpu",
     max_episode_steps: int | None = None,
     fps_backend: str = "auto",
+    sim_backend: str | None = None,
 ) -> EnvBase:
     """Build the env of ``task`` (see ``envs.list_tasks()``).
 
@@ -46,6 +48,8 @@ def make_env(
         device: device of the output tensors.
         max_episode_steps: truncation length (``None`` = the task's default, 200).
         fps_backend: ``"auto"`` (fpsample on CPU, torch on CUDA), ``"fpsample"``, ``"fpsample_exact"``, ``"torch"``.
+        sim_backend: ManiSkill tasks only: ``"physx_cpu"`` (the default) or ``"physx_cuda"`` (needs CUDA); see
+            docs/maniskill.md.
 
     Returns:
         A ``TransformedEnv``; ``env.base_env.sim`` (or ``get_sim(env)``) is the simulator handle, ``env.task``
@@ -59,15 +63,23 @@ def make_env(
         raise ValueError(f"unknown observation keys {bad}; valid: {list(ALL_OBSERVATIONS)}")
     if "point_cloud" in observations and int(num_points) <= 0:
         raise ValueError(f"num_points must be positive, got {num_points}")
+    if sim_backend is not None and spec.suite != "maniskill":
+        raise ValueError(f"sim_backend is a ManiSkill option; {spec.name} is a MuJoCo task")
     point_cloud = None
     if "point_cloud" in observations:
         point_cloud = FusedPointCloud(num_points, *spec.workspace_box, rgb=point_cloud_rgb, backend=fps_backend)
+    cameras = as_camera_specs(cameras, spec.default_camera)
+    if spec.suite == "maniskill":
+        return _make_maniskill_env(
+            spec, cameras, image_size, observations, seed, device, max_episode_steps, point_cloud,
+            sim_backend or "physx_cpu",
+        )
     sim = _make_sim(spec, seed, max_episode_steps)
     try:
         base = MujocoTaskEnv(
             spec,
             sim,
-            as_camera_specs(cameras, spec.default_camera),
+            cameras,
             image_size=image_size,
             observations=observations,
             seed=seed,
@@ -79,6 +91,23 @@ def make_env(
         sim.close()
         raise
     return TransformedEnv(base)  # a TransformedEnv, so callers can append transforms and reach env.base_env
+
+
+def _make_maniskill_env(
+    spec, cameras, image_size, observations, seed, device, max_episode_steps, point_cloud, sim_backend
+) -> EnvBase:
+    from envs.maniskill_sim import ManiSkillSim  # imports mani_skill only here
+
+    sim = ManiSkillSim(spec, image_size=image_size, sim_backend=sim_backend)
+    try:
+        base = ManiSkillTaskEnv(
+            spec, sim, cameras, image_size=image_size, observations=observations, seed=seed,
+            max_episode_steps=max_episode_steps, device=device, point_cloud=point_cloud,
+        )
+    except Exception:
+        sim.close()
+        raise
+    return TransformedEnv(base)
 
 
 def _make_sim(spec, seed, max_episode_steps) -> MujocoSim:
@@ -93,17 +122,20 @@ def _make_sim(spec, seed, max_episode_steps) -> MujocoSim:
     raise ValueError(f"no env builder for suite {spec.suite!r}")  # pragma: no cover
 
 
-def get_sim(env: EnvBase) -> MujocoSim:
-    """The simulator handle (``.model``, ``.data``, ``.gym_env``, ``.episode_index``, ``.episode_seed``) of an env
-    built by ``make_env`` (through any number of ``TransformedEnv`` layers)."""
+def get_sim(env: EnvBase):
+    """The simulator handle (``.gym_env``, ``.data``, ``.episode_index``, ``.episode_seed``; MuJoCo's also
+    ``.model``) of an env built by ``make_env`` (through any number of ``TransformedEnv`` layers): a ``MujocoSim``
+    or an ``envs.maniskill_sim.ManiSkillSim``."""
     inner = env
     for _ in range(16):
-        if isinstance(inner, MujocoTaskEnv):
+        if isinstance(inner, (MujocoTaskEnv, ManiSkillTaskEnv)):
             return inner.sim
         inner = getattr(inner, "base_env", None)
         if inner is None:
             break
-    raise ValueError(f"{type(env).__name__} does not wrap a MujocoTaskEnv (was it built by envs.make_env?)")
+    raise ValueError(
+        f"{type(env).__name__} does not wrap a MujocoTaskEnv or ManiSkillTaskEnv (was it built by envs.make_env?)"
+    )
 
 
 __all__ = ["ALL_OBSERVATIONS", "RENDER_KEYS", "get_sim", "make_env", "torch"]

@@ -1,7 +1,8 @@
 """Task registry: every task rl4d can build, with its camera, workspace box and instruction.
 
-Names are ``"<suite>/<task>"``: ``adroit/door``, ``adroit/hammer``, ``adroit/pen``, ``adroit/relocate`` and the 50
-MetaWorld v3 tasks ``metaworld/<env name>`` (e.g. ``metaworld/button-press-v3``).
+Names are ``"<suite>/<task>"``: ``adroit/door``, ``adroit/hammer``, ``adroit/pen``, ``adroit/relocate``, the 50
+MetaWorld v3 tasks ``metaworld/<env name>`` (e.g. ``metaworld/button-press-v3``) and the ManiSkill3 table-top tasks
+``maniskill/<env id>`` (e.g. ``maniskill/PickCube-v1``; their table is ``envs/maniskill_tasks.py``).
 
 Workspace boxes (world frame, metres) crop point clouds to the robot hand and the task objects:
 
@@ -12,6 +13,7 @@ Workspace boxes (world frame, metres) crop point clouds to the robot hand and th
 * MetaWorld: the table top is z = 0 with a 12 cm retaining wall at x = +-0.7, y = 0.2 and y = 1.0; the box
   x in [-0.6, 0.6], y in [0.3, 0.96], z in [0.005, 0.45] keeps the gripper, the objects and the goal markers and
   drops the table, the walls and most of the upper arm.
+* ManiSkill: see ``envs/maniskill_tasks.py`` (table top z = 0, objects within ~0.25 m of the origin).
 """
 
 from __future__ import annotations
@@ -29,14 +31,21 @@ class UnknownTaskError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class TaskUnavailableError(UnknownTaskError):
+    """A task rl4d knows that cannot be built on this machine: its assets must be downloaded, or its simulator
+    is missing (ManiSkill not installed, no Vulkan device). A user error like an unknown name (the recipes print
+    it as one line); the message says what is missing and what to do."""
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskSpec:
     """Static description of one task.
 
     Attributes:
         name: ``"<suite>/<task>"``.
-        suite: ``"adroit"`` or ``"metaworld"``.
-        env_id: gymnasium id (Adroit, e.g. ``AdroitHandDoor-v1``) or MetaWorld env name (``button-press-v3``).
+        suite: ``"adroit"``, ``"metaworld"`` or ``"maniskill"``.
+        env_id: gymnasium id (Adroit, e.g. ``AdroitHandDoor-v1``; ManiSkill, e.g. ``PickCube-v1``) or MetaWorld env
+            name (``button-press-v3``).
         default_camera: camera of the scene XML used when ``make_env(cameras=None)``.
         workspace_min, workspace_max: xyz corners of the point-cloud crop box (world frame, metres).
         instruction: a short language instruction.
@@ -136,11 +145,17 @@ def _metaworld_tasks() -> list[TaskSpec]:
     return tasks
 
 
-_REGISTRY: dict[str, TaskSpec] = {t.name: t for t in _ADROIT + _metaworld_tasks()}
+def _maniskill_tasks() -> list[TaskSpec]:
+    from envs.maniskill_tasks import maniskill_tasks  # a static table: no mani_skill import
+
+    return maniskill_tasks()
+
+
+_REGISTRY: dict[str, TaskSpec] = {t.name: t for t in _ADROIT + _metaworld_tasks() + _maniskill_tasks()}
 
 
 def list_tasks(suite: str | None = None) -> list[str]:
-    """All task names, optionally of one suite (``"adroit"`` or ``"metaworld"``)."""
+    """All task names, optionally of one suite (``"adroit"``, ``"metaworld"`` or ``"maniskill"``)."""
     suites = sorted({t.suite for t in _REGISTRY.values()})
     if suite is not None and suite not in suites:
         raise ValueError(f"unknown suite {suite!r}; valid suites: {suites}")
@@ -157,9 +172,29 @@ def get_task(name: str) -> TaskSpec:
     matches = [n for n in _REGISTRY if n.split("/", 1)[1] == name]
     if len(matches) == 1:
         return _REGISTRY[matches[0]]
+    if isinstance(name, str) and name.startswith("maniskill/"):
+        _maniskill_name_error(name)
     close = difflib.get_close_matches(name, list(_REGISTRY), n=5, cutoff=0.5)
     hint = f" Did you mean one of {close}?" if close else ""
     raise UnknownTaskError(
         f"unknown task {name!r}.{hint} Adroit tasks: {list_tasks('adroit')}; all "
-        f"{len(list_tasks('metaworld'))} MetaWorld tasks via envs.list_tasks('metaworld')."
+        f"{len(list_tasks('metaworld'))} MetaWorld tasks via envs.list_tasks('metaworld'); ManiSkill tasks: "
+        f"{list_tasks('maniskill')}."
     )
+
+
+def _maniskill_name_error(name: str) -> None:
+    """Raise the error for an unregistered ``maniskill/...`` name: an asset-download task or an unknown one."""
+    from envs.maniskill_tasks import NEEDS_DOWNLOAD
+
+    env_id = name.split("/", 1)[1]
+    if env_id in NEEDS_DOWNLOAD:
+        raise TaskUnavailableError(
+            f"ManiSkill task {env_id!r} needs assets that mani-skill does not ship ({NEEDS_DOWNLOAD[env_id]}); rl4d "
+            "builds only the tasks whose assets come with the package (docs/maniskill.md). With internet access, "
+            f"`python -m mani_skill.utils.download_asset {env_id}` fetches them, but rl4d has no workspace box or "
+            f"expert for it; registered ManiSkill tasks: {list_tasks('maniskill')}"
+        )
+    close = difflib.get_close_matches(name, list_tasks("maniskill"), n=3, cutoff=0.5)
+    hint = f" Did you mean one of {close}?" if close else ""
+    raise UnknownTaskError(f"unknown ManiSkill task {name!r}.{hint} Registered: {list_tasks('maniskill')}")
