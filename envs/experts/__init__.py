@@ -1,7 +1,7 @@
 """Scripted experts that read privileged simulator state (see ``docs/CONVENTIONS.md``, "Experts").
 
 ``make_expert(task_name, env)`` builds a TorchRL policy for an env from ``envs.make_env``. The per-family expert
-modules (``metaworld``, ``adroit``) register their factories when imported; they are imported lazily, on the first
+modules (``metaworld``, ``adroit``, ``maniskill``) register their factories when imported; they are imported lazily, on the first
 ``make_expert``/``registered_experts`` call, so importing ``envs.experts`` stays cheap.
 """
 
@@ -33,7 +33,7 @@ __all__ = [
 
 # Modules that register built-in experts. Adroit is optional only while it is being written: a missing module is
 # skipped, any other import error (a bug inside it, a missing dependency of it) propagates.
-_BUILTIN_EXPERT_MODULES = ("envs.experts.metaworld", "envs.experts.adroit")
+_BUILTIN_EXPERT_MODULES = ("envs.experts.metaworld", "envs.experts.adroit", "envs.experts.maniskill")
 _OPTIONAL_WHILE_MISSING = {"envs.experts.adroit"}
 _loaded = False
 
