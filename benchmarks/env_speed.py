@@ -15,7 +15,19 @@ variant, then rep 2, ...) so a busy machine slows all of them alike; the median 
 
 Ratios > 1 mean slower than the raw reference. Also: FPS cost alone on the cropped cloud.
 
+ManiSkill tasks (``maniskill/...``, on by default when ManiSkill is installed) get their own rows:
+
+* ``raw``: the bare ManiSkill env (``obs_mode="none"``, ``pd_joint_pos``) ``step`` + one picture of its
+  ``base_camera`` at the same size (``update_render``, ``take_picture``, reading Color and PositionSegmentation):
+  the floor for an RGB-D env;
+* ``make_env`` / ``rgbd`` / ``state`` as above;
+* ``ms_pointcloud``: ManiSkill's own ``obs_mode="pointcloud"`` (all sensors, dense cloud, no crop or FPS), what one
+  would use without rl4d.
+The first picture of a process costs ~30-100 s on a CPU Vulkan driver (SAPIEN computes a BRDF lookup table); it
+falls into the untimed warm-up.
+
     python benchmarks/env_speed.py [--steps 100] [--reps 3] [--clock wall|cpu]
+    python benchmarks/env_speed.py --tasks maniskill/PickCube-v1 --sizes 64 --steps 10
 """
 
 from __future__ import annotations
@@ -35,7 +47,7 @@ import torch  # noqa: E402
 from torchrl.envs import Compose, TransformedEnv  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
-from envs import get_sim, make_env  # noqa: E402
+from envs import get_sim, get_task, make_env  # noqa: E402
 from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample  # noqa: E402
 
 RENDER = ("pixels", "depth", "intrinsics", "extrinsics")
@@ -175,18 +187,117 @@ def fps_cost(task, hw, repeats=30):
     return len(xyz), (time.perf_counter() - t0) / repeats * 1e3
 
 
+class ManiSkillRawRunner:
+    """The bare ManiSkill env of an rl4d env's simulator handle, stepped directly with the same (scaled) actions;
+    with ``hw``, plus one picture of its ``base_camera`` per step (the camera is built at that size)."""
+
+    def __init__(self, task, hw):
+        self.env = make_env(task, observations=("agent_pos",), seed=0, image_size=hw or (84, 84))
+        self.sim = get_sim(self.env)
+        rng = np.random.default_rng(0)
+        self.actions = [torch.as_tensor(self.sim.to_env_action(a), dtype=torch.float32)
+                        for a in rng.uniform(-1, 1, (1000, self.env.action_spec.shape[-1]))]
+        self.hw = hw
+
+    def __call__(self, steps):
+        self.env.reset()
+        gym_env = self.sim.gym_env
+        camera = gym_env._sensors["base_camera"].camera if self.hw is not None else None
+        t0 = clock()
+        for i in range(steps):
+            gym_env.step(self.actions[i])
+            if camera is not None:
+                gym_env.scene.update_render(update_sensors=True, update_human_render_cameras=False)
+                camera.take_picture()
+                camera.get_picture(["Color", "PositionSegmentation"])
+        return steps / (clock() - t0)
+
+    def close(self):
+        self.env.close()
+
+
+class ManiSkillPointCloudRunner:
+    """ManiSkill's own ``obs_mode="pointcloud"`` env (every sensor at ``hw``), stepped with random actions."""
+
+    def __init__(self, task, hw):
+        import gymnasium as gym
+
+        from envs.maniskill_sim import import_maniskill
+
+        import_maniskill()
+        self.env = gym.make(get_task(task).env_id, obs_mode="pointcloud", control_mode="pd_joint_pos",
+                            render_backend="gpu" if torch.cuda.is_available() else "cpu",
+                            sensor_configs={"width": hw[1], "height": hw[0]}).unwrapped
+        space = self.env.single_action_space
+        self.actions = [torch.as_tensor(a, dtype=torch.float32)
+                        for a in np.random.default_rng(0).uniform(space.low, space.high, (1000, space.shape[0]))]
+
+    def __call__(self, steps):
+        self.env.reset(seed=0)
+        t0 = clock()
+        for i in range(steps):
+            self.env.step(self.actions[i])
+        return steps / (clock() - t0)
+
+    def close(self):
+        self.env.close()
+
+
+def maniskill_rows(task, sizes, steps, reps):
+    """Time the ManiSkill variants of ``task`` (interleaved repetitions) and print one row per size."""
+    runners = {"state_raw": ManiSkillRawRunner(task, None),
+               "state": EnvRunner(make_env(task, observations=("agent_pos",), seed=0))}
+    for s in sizes:
+        hw = (s, s)
+        runners[f"raw{s}"] = ManiSkillRawRunner(task, hw)
+        runners[f"make_env{s}"] = EnvRunner(make_env(task, image_size=hw, num_points=512, seed=0))
+        runners[f"rgbd{s}"] = EnvRunner(make_env(task, image_size=hw, observations=("agent_pos",) + RENDER, seed=0))
+        runners[f"ms_pointcloud{s}"] = ManiSkillPointCloudRunner(task, hw)
+    for r in runners.values():  # warm-up: the process's first picture builds SAPIEN's BRDF table
+        r(2)
+    results = {k: [] for k in runners}
+    for _ in range(reps):
+        for k, r in runners.items():
+            results[k].append(r(steps))
+    for r in runners.values():
+        r.close()
+    med = {k: float(np.median(v)) for k, v in results.items()}
+    print(f"{task:28s} state-only: make_env {med['state']:7.1f} steps/s | raw step {med['state_raw']:7.1f} "
+          f"(ratio {med['state_raw'] / med['state']:4.2f})")
+    for s in sizes:
+        raw = med[f"raw{s}"]
+        print(f"{task:28s} {s}x{s}: raw step + 1 picture {raw:6.2f} steps/s | make_env {med[f'make_env{s}']:6.2f} "
+              f"(ratio {raw / med[f'make_env{s}']:4.2f}) | rgbd {med[f'rgbd{s}']:6.2f} "
+              f"(ratio {raw / med[f'rgbd{s}']:4.2f}) | ManiSkill pointcloud mode {med[f'ms_pointcloud{s}']:6.2f} "
+              f"(ratio {raw / med[f'ms_pointcloud{s}']:4.2f})")
+
+
+def _default_tasks() -> list[str]:
+    tasks = ["adroit/door", "metaworld/button-press-v3"]
+    try:
+        import mani_skill  # noqa: F401
+    except ImportError:
+        print("(ManiSkill is not installed: no ManiSkill rows)")
+        return tasks
+    return [*tasks, "maniskill/PickCube-v1"]
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--reps", type=int, default=3)
-    parser.add_argument("--tasks", nargs="+", default=["adroit/door", "metaworld/button-press-v3"])
+    parser.add_argument("--tasks", nargs="+", default=None, help="default: Adroit door, MetaWorld button-press "
+                        "and, when ManiSkill is installed, maniskill/PickCube-v1")
     parser.add_argument("--sizes", nargs="+", type=int, default=[84, 128])
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="wall",
                         help="wall time, or process CPU time (steadier on a shared machine)")
     args = parser.parse_args()
     _clock[0] = CLOCKS[args.clock]
     torch.set_num_threads(1)
-    for task in args.tasks:
+    for task in args.tasks or _default_tasks():
+        if task.startswith("maniskill/"):
+            maniskill_rows(task, args.sizes, args.steps, args.reps)
+            continue
         runners = {"state_raw": RawRunner(task, None), "state": EnvRunner(make_env(task, observations=("agent_pos",), seed=0))}
         for s in args.sizes:
             hw = (s, s)
