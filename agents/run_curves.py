@@ -49,6 +49,8 @@ def save_run_curves(run_dir: str | Path, evals: Sequence[Mapping[str, Any]], tit
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from envs.figures import save_figure
+
     run_dir = Path(run_dir)
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.0, 5.2), dpi=110, sharex=True,
                                       gridspec_kw={"height_ratios": [1, 1]})
@@ -78,8 +80,4 @@ def save_run_curves(run_dir: str | Path, evals: Sequence[Mapping[str, Any]], tit
     bottom.grid(alpha=0.3)
     if bottom.lines:
         bottom.legend(frameon=False, fontsize=7)
-    fig.tight_layout()
-    path = run_dir / "curves.png"
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, run_dir / "curves.png")

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.evaluation import _dotted, _read_evals  # noqa: E402
+from agents.evaluation import _dotted, _read_evals
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -66,6 +66,8 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from envs.figures import save_figure
+
     tasks = sorted({r["task"] for r in runs})
     labels = sorted({r["label"] for r in runs})
     colour = {lab: f"C{i}" for i, lab in enumerate(labels)}
@@ -93,11 +95,7 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
         bottom.set_xlabel("training step")
         bottom.grid(alpha=0.3)
     axes[0, 0].legend(frameon=False, fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def table(runs: list[dict]) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.evaluation import metric_scale, results_table, summarize_runs  # noqa: E402
+from agents.evaluation import metric_scale, results_table, summarize_runs
 
 
 def plot_groups(result: dict, path: str | Path) -> Path:
@@ -30,6 +30,8 @@ def plot_groups(result: dict, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
+
+    from envs.figures import save_figure
 
     groups = result["groups"]
     factor, unit = metric_scale(result["metric"])
@@ -54,12 +56,7 @@ def plot_groups(result: dict, path: str | Path) -> Path:
     if unit == "%":
         ax.set_ylim(0, 105)
     ax.legend(frameon=False, fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv: list[str] | None = None) -> dict:

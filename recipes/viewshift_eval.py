@@ -165,6 +165,8 @@ def plot(groups: list[dict], angles, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from envs.figures import save_figure
+
     tasks = list(dict.fromkeys(g["task"] for g in groups))
     agents = list(dict.fromkeys(g["agent"] for g in groups))
     fig, axes = plt.subplots(1, len(tasks), figsize=(1.0 + 3.6 * len(tasks), 3.6), dpi=120, squeeze=False,
@@ -183,10 +185,7 @@ def plot(groups: list[dict], angles, path: Path) -> Path:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("success rate")
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def main(argv=None) -> dict:

@@ -44,6 +44,8 @@ def save_preview_figure(samples: Sequence[Mapping[str, np.ndarray]], columns: Se
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from envs.figures import save_figure
+
     rows, cols, dpi = len(samples), len(columns), 100
     inch = max(tile_px, 128) / dpi
     fig, axes = plt.subplots(rows, cols + 1, figsize=(inch * cols + 0.6, inch * rows + 0.7), dpi=dpi, squeeze=False,
@@ -78,9 +80,4 @@ def save_preview_figure(samples: Sequence[Mapping[str, np.ndarray]], columns: Se
             axes[r, cols].axis("off")
     if title:
         fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
