@@ -85,7 +85,8 @@ class MotionPlanningController(Controller):
     """One ManiSkill motion-planning solution driving the episode, one action per :meth:`act` (see the module
     docstring). Actions are the solution's ``pd_joint_pos`` targets scaled to ``[-1, 1]``."""
 
-    attempts_per_demo: ClassVar[int] = 3
+    #: PlugCharger's and PegInsertionSide's solutions succeed ~50 % of the time (docs/maniskill.md).
+    attempts_per_demo: ClassVar[int] = 4
 
     def __init__(self, solve: Any) -> None:
         self.solve = solve
