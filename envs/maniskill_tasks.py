@@ -12,8 +12,8 @@ upper arm. Flat goal discs (PullCube, PushT, RollBall, PokeCube) lie ~1 mm above
 cropped cloud's geometry (at the renderer's 1 mm depth resolution they cannot be told from the table top).
 
 Episode lengths are rl4d's, not ManiSkill's (its 50-step limits are for delta-pose RL controllers): the motion
-planners' solutions take 50-110 steps (PickCube, PushCube, StackCube) and up to ~230 (PegInsertionSide,
-PlugCharger), measured here, and the rest of the episode holds the final pose.
+planners' solutions take 50-110 steps (PickCube, PushCube, StackCube), up to 198 (PegInsertionSide) and 232
+(PlugCharger), measured here, and the rest of the episode holds the final pose.
 """
 
 from __future__ import annotations
@@ -45,9 +45,9 @@ def maniskill_tasks() -> list[TaskSpec]:
         _task("PickCube-v1", "pick up the red cube and move it to the green goal", 100),
         _task("PushCube-v1", "push the cube to the red and white target", 100),
         _task("StackCube-v1", "stack the red cube on top of the green cube", 150),
-        _task("PegInsertionSide-v1", "insert the peg into the hole in the box from the side", 200,
+        _task("PegInsertionSide-v1", "insert the peg into the hole in the box from the side", 250,
               box=((-0.35, -0.35, 0.005), (0.35, 0.45, 0.45))),
-        _task("PlugCharger-v1", "plug the charger into the wall receptacle", 250),
+        _task("PlugCharger-v1", "plug the charger into the wall receptacle", 300),
         _task("PullCube-v1", "pull the cube back to the red and white target", 100),
         _task("LiftPegUpright-v1", "lift the peg lying on the table and stand it upright", 150),
         _task("PokeCube-v1", "use the peg to push the cube to the goal", 100,
