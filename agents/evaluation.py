@@ -223,8 +223,8 @@ class Evaluator:
                 bar.update(n)
                 bar.set_postfix(success=f"{sum(e['success'] for e in episodes)}/{len(episodes)}")
         except Exception as err:
+            died = dead_worker_error(workers, f"{what} (wave {len(episodes) // n + 1} of {waves})")
             self._discard_env()
-            died = dead_worker_error(workers, f"{what} (wave {len(episodes) // n + 1} of {waves})", err)
             if died is not None:
                 raise died from err
             raise

@@ -227,7 +227,8 @@ def test_a_fallback_without_optimizer_state_resumes_with_fresh_moments_and_says_
     _truncate(ck / "step_00000010" / "weights.safetensors")
     resumed = _trainer(tmp_path / "r", steps=10, checkpoint_every=5, resume=True)
     assert resumed.fit()["step"] == 10
-    err = capsys.readouterr().err
+    out, err = capsys.readouterr()
+    assert "[rl4d] resumed from " in out and "step_00000005 at step 5" in out
     assert "skipping damaged checkpoint step_00000010" in err
     assert "step_00000005 keeps no optimizer state" in err and "fresh AdamW moments" in err
     assert (ck / "step_00000010" / "optimizer.pt").exists() and not (ck / "step_00000005" / "optimizer.pt").exists()
