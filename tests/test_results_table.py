@@ -10,7 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "recipes"))
 
-from results_table import main as results_main  # noqa: E402
+from results_table import main as results_main
 
 TASK = "metaworld/reach-v3"
 
