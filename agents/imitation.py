@@ -172,13 +172,13 @@ class EvaluationWithPictures:
     def __call__(self, model: torch.nn.Module, step: int | None = None) -> dict[str, Any]:
         import warnings
 
+        from agents.evaluation import _read_evals
         from agents.run_curves import save_run_curves
 
         result = self.evaluator(model, step=step)
         try:
-            path = self.run_dir / "evals.jsonl"
-            earlier = [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-            by_step = {int(e["step"]): e for e in earlier if isinstance(e, dict) and "step" in e}
+            earlier = _read_evals(self.run_dir) if (self.run_dir / "evals.jsonl").exists() else []
+            by_step = {int(e["step"]): e for e in earlier}
             if step is not None:
                 by_step[int(step)] = {"step": int(step), **result}
             save_run_curves(self.run_dir, [by_step[s] for s in sorted(by_step)], title=self.title)

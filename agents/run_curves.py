@@ -12,7 +12,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["read_metric_curves", "save_run_curves"]
+__all__ = ["read_metric_curves", "running_mean", "save_run_curves"]
 
 
 def read_metric_curves(run_dir: str | Path, prefix: str = "train/loss") -> dict[str, tuple[list[int], list[float]]]:
@@ -37,7 +37,8 @@ def read_metric_curves(run_dir: str | Path, prefix: str = "train/loss") -> dict[
     return {k: (sorted(v), [v[s] for s in sorted(v)]) for k, v in sorted(curves.items())}
 
 
-def _running_mean(values: Sequence[float], width: int = 5) -> list[float]:
+def running_mean(values: Sequence[float], width: int = 5) -> list[float]:
+    """Mean over the last ``width`` values at each position (fewer at the start)."""
     return [sum(values[max(0, i - width + 1): i + 1]) / len(values[max(0, i - width + 1): i + 1])
             for i in range(len(values))]
 
@@ -72,7 +73,7 @@ def save_run_curves(run_dir: str | Path, evals: Sequence[Mapping[str, Any]], tit
             continue  # the total is the sum of the drawn terms
         points = [(s, v) for s, v in zip(loss_steps, values) if v > 0]  # log scale: a term still off (0) is skipped
         if points:
-            bottom.plot([s for s, _ in points], _running_mean([v for _, v in points]), lw=1,
+            bottom.plot([s for s, _ in points], running_mean([v for _, v in points]), lw=1,
                         label=key.removeprefix("train/"))
     bottom.set_yscale("log")
     bottom.set_ylabel("training loss (running mean)")

@@ -20,6 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.evaluation import _dotted, _read_evals
+from agents.run_curves import read_metric_curves, running_mean
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -36,28 +37,10 @@ def read_run(run_dir: Path, loss_key: str, label_keys: list[str]) -> dict:
     """Evaluations, the loss curve and a label of one run dir."""
     cfg = json.loads((run_dir / "config.json").read_text())
     evals = _read_evals(run_dir)
-    loss_steps, losses = [], []
-    metrics = run_dir / "metrics.jsonl"
-    if metrics.exists():
-        for line in metrics.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue  # a line torn by a kill
-            if loss_key in rec:
-                loss_steps.append(int(rec["step"]))
-                losses.append(float(rec[loss_key]))
+    loss_steps, losses = read_metric_curves(run_dir, prefix=loss_key).get(loss_key, ([], []))
     label = " ".join(str(_dotted(cfg, k)) for k in label_keys)
     return {"run_dir": str(run_dir), "task": cfg.get("task", "?"), "label": label, "evals": evals,
             "loss_steps": loss_steps, "losses": losses}
-
-
-def running_mean(values: list[float], width: int = 5) -> list[float]:
-    out = []
-    for i in range(len(values)):
-        window = values[max(0, i - width + 1): i + 1]
-        out.append(sum(window) / len(window))
-    return out
 
 
 def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
