@@ -77,7 +77,9 @@ class TrainConfig:
     epochs: int | None = None
     """passes over the batch source (needs ``len(batches)``); None when ``steps`` is given."""
     batch_size: int = 128
-    """samples per batch (read by the recipe's sampler; recorded here so it is saved and swept with the run)."""
+    """samples per batch (read by the recipe's sampler; recorded here so it is saved and swept with the run). The
+    global batch: under torchrun each of W processes trains on batch_size / W of it (it must divide), so a run
+    computes the same updates on any number of processes and the LR needs no scaling (docs/scaling.md)."""
     lr: float = 1e-4
     weight_decay: float = 1e-6
     betas: tuple[float, float] = (0.95, 0.999)
@@ -114,6 +116,12 @@ class TrainConfig:
     ``.<run dir name>.old-<timestamp>``; ``--overwrite`` for short. Without it (or --resume) a non-empty run dir
     is refused."""
     progress_bar: bool = _runtime(True)
+    dist_timeout_s: float = _runtime(1800.0)
+    """under torchrun: seconds a process waits for the others in any collective (gradient all-reduce, evaluation
+    gather, the demo-collection barrier) before it fails instead of hanging on a dead or stuck rank."""
+    ddp_find_unused_parameters: bool | None = _runtime(None)
+    """under torchrun: DDP's ``find_unused_parameters`` (needed when a step leaves trainable parameters out of the
+    graph); None = on when the loss has a step schedule (``set_step``, e.g. DP4's delayed world-model loss)."""
 
     def __post_init__(self) -> None:
         self.betas = tuple(float(b) for b in self.betas)  # JSON/YAML round trips give lists
@@ -143,6 +151,7 @@ class TrainConfig:
         for name in ("checkpoint_every", "keep_checkpoints", "log_every"):
             _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}")
         _check(self.eval_every >= 0, f"train.eval_every must be >= 0 (0 = only at the end), got {self.eval_every}")
+        _check(self.dist_timeout_s > 0, f"train.dist_timeout_s must be > 0, got {self.dist_timeout_s}")
 
 
 @dataclass
@@ -180,6 +189,10 @@ class EvalConfig:
     """the summary reports the mean of the best K evaluations (DP3's protocol) beside the final one."""
     save_video: bool = _runtime(True)
     video_fps: int = _runtime(20)
+    step_timeout_s: float = _runtime(300.0)
+    """with ``parallel``: the longest wait for an env worker's reset or step before the evaluation stops with an
+    error naming the worker (which is killed); generous, since a simulator's first render can take minutes
+    (SAPIEN's took 25-120 s on a loaded machine). Serial envs run in this process and have no such limit."""
     camera_shift_deg: float = _runtime(0.0)
     """evaluate under a camera orbited by this azimuth (degrees); 0 = the training camera."""
     seed: int = _runtime(100_000)
@@ -194,6 +207,7 @@ class EvalConfig:
     def __post_init__(self) -> None:
         for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps"):
             _check(getattr(self, name) >= 1, f"eval.{name} must be >= 1, got {getattr(self, name)}")
+        _check(self.step_timeout_s > 0, f"eval.step_timeout_s must be > 0, got {self.step_timeout_s}")
         _check(self.n_envs <= self.episodes,
                f"eval.n_envs ({self.n_envs}) cannot exceed eval.episodes ({self.episodes})")
         _check(self.episodes % self.n_envs == 0,

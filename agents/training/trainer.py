@@ -21,9 +21,15 @@ carries the wall time on (``elapsed_s``). Ctrl-C finishes the current step, save
 command that resumes (``interrupt.py``). An evaluation that fails (e.g. an env worker killed) saves a checkpoint of
 its step marked for evaluation too, so the resume evaluates it first; a failure outside the program
 (``RunFailure``) is re-raised as one line saying so, anything else keeps its traceback after that line.
+
+Under ``torchrun`` (``distributed.py``) the loss module runs inside ``DistributedDataParallel``, each rank trains on
+its share of the step's global batch, the loss terms are averaged over the ranks before the NaN guard (so every
+rank stops at the same step) and only rank 0 writes; every rank evaluates (the evaluator splits the episodes).
+Without torchrun none of this runs: the single-process run is unchanged.
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import json
 import logging
@@ -46,6 +52,7 @@ from agents.training.checkpoint import (
     read_checkpoint_meta,
     restore_rng_state,
 )
+from agents.training import distributed
 from agents.training.config import TrainConfig, save_config
 from agents.training.ema import EMA
 from agents.training.interrupt import StepBoundaryInterrupt, TrainingInterrupted, resume_command
@@ -123,17 +130,25 @@ class Trainer:
         logger: a ``RunLogger``; a JSONL-only one is made (and closed) when None.
         agent: agent name stored in checkpoints (resume refuses another agent's checkpoints).
         config: the full experiment config (saved with the run and fingerprinted); defaults to ``cfg``.
+        shard_batches: under torchrun, keep this rank's rows (``distributed.rank_share``) of each global batch of
+            ``cfg.batch_size``; False when the source yields this rank's share itself (``run_imitation`` does, to
+            build only the windows it trains on). Ignored in one process.
     """
 
     def __init__(self, model: nn.Module, loss_module: nn.Module, batches: Iterable, cfg: TrainConfig,
                  run_dir: str | Path, evaluate: Callable[..., Mapping[str, Any]] | None = None,
-                 logger: RunLogger | None = None, *, agent: str = "agent", config: Any = None) -> None:
+                 logger: RunLogger | None = None, *, agent: str = "agent", config: Any = None,
+                 shard_batches: bool = True) -> None:
         if not isinstance(cfg, TrainConfig):
             raise TypeError(f"cfg must be a TrainConfig, got {type(cfg).__name__}")
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.device = resolve_device(cfg.device)
+        self.device = distributed.init_distributed(resolve_device(cfg.device), cfg.dist_timeout_s)
+        self.rank, self.world_size = distributed.rank(), distributed.world_size()
+        self.is_main = self.rank == 0
+        self._rows = distributed.rank_share(cfg.batch_size) if self.world_size > 1 else None
+        self._shard_batches = shard_batches
         self.amp = cfg.amp if self.device.type == "cuda" else "none"
         if cfg.amp != "none" and self.amp == "none":
             warnings.warn(f"train.amp={cfg.amp!r} ignored: training on CPU", stacklevel=2)
@@ -146,13 +161,16 @@ class Trainer:
         self.evaluate = evaluate
         self.config = config if config is not None else cfg
         self._own_logger = logger is None
-        self.logger = logger if logger is not None else RunLogger(self.run_dir)
+        if logger is None:
+            logger = RunLogger(self.run_dir) if self.is_main else distributed.NullLogger(self.run_dir)
+        self.logger = logger
 
         self.total_steps = self._total_steps()
         self.params = _unique_trainable(self.loss_module, self.model)
         if not self.params:
             raise ValueError("model and loss_module have no trainable parameters")
         self.optimizer = make_adamw(self.params, cfg)
+        self.forward_loss = self._distributed_loss() if self.world_size > 1 else self.loss_module
         from diffusers.optimization import get_scheduler
 
         self.scheduler = get_scheduler("cosine" if cfg.lr_schedule == "cosine" else "constant_with_warmup",
@@ -178,6 +196,18 @@ class Trainer:
         self._eval_pending = False  # the checkpoint was saved by Ctrl-C during this step's evaluation
         self.last_eval: dict[str, Any] = {}
         self.last_metrics: dict[str, float] = {}
+
+    def _distributed_loss(self) -> nn.Module:
+        """The loss module inside DDP; ``find_unused_parameters`` on when asked, or (None) when the loss has a step
+        schedule (``set_step``: an auxiliary loss may be skipped before its start step)."""
+        in_loss = {id(p) for p in self.loss_module.parameters()}
+        if any(id(p) not in in_loss for p in self.params):
+            raise ValueError("under torchrun every trainable parameter must belong to the loss module (DDP wraps "
+                             "it); the model has parameters the loss module does not hold")
+        find_unused = self.cfg.ddp_find_unused_parameters
+        if find_unused is None:
+            find_unused = hasattr(self.loss_module, "set_step")
+        return distributed.ddp_loss(self.loss_module, self.device, find_unused)
 
     # -------------------------------------------------------------------------------------------------------
     @property
@@ -206,8 +236,13 @@ class Trainer:
         """Train to ``total_steps`` (resuming first when ``cfg.resume``); returns final metrics + last eval.
         Holds the run dir's lock throughout; a resume is checked before ``config.json`` is written."""
         try:
-            with hold_run_dir_lock(self.run_dir):
+            with hold_run_dir_lock(self.run_dir) if self.is_main else contextlib.nullcontext():
                 return self._fit()
+        except Exception as err:
+            failure = distributed.collective_failure(err)
+            if failure is None:
+                raise
+            raise RunFailure(f"rank {self.rank} of {self.world_size} at step {self.step}: {failure}") from err
         finally:
             if self._own_logger:
                 self.logger.close()
@@ -218,18 +253,21 @@ class Trainer:
         if self.cfg.resume:
             self.checkpoints.verify_newest()  # NoCheckpointError / CheckpointMismatchError before any write
             self.resume()
-        save_config(self.config, self.run_dir)
+        if self.is_main:
+            save_config(self.config, self.run_dir)
         self._fit_started = time.perf_counter()
         if self._eval_pending:  # interrupted during this step's evaluation last time
             self._evaluate_or_save()
             self._eval_pending = False
         if self.step >= self.total_steps:
-            print(f"[rl4d] {self.agent}: run already complete at step {self.step}", flush=True)
+            self._say(f"[rl4d] {self.agent}: run already complete at step {self.step}")
             return {"step": self.step, **self.last_metrics, **self.last_eval}
-        print(f"[rl4d] training {self.agent}: step {self.step} -> {self.total_steps} on {self.device.type}, "
-              f"{self.num_threads} torch thread(s)", flush=True)
+        ranks = f" x {self.world_size} processes (batch {self.cfg.batch_size // self.world_size} each)" \
+            if self.world_size > 1 else ""
+        self._say(f"[rl4d] training {self.agent}: step {self.step} -> {self.total_steps} on {self.device.type}"
+                  f"{ranks}, {self.num_threads} torch thread(s)")
         self._log_run_facts = True
-        bar = tqdm(total=self.total_steps, initial=self.step, disable=not self.cfg.progress_bar,
+        bar = tqdm(total=self.total_steps, initial=self.step, disable=not (self.cfg.progress_bar and self.is_main),
                    desc=self.agent, dynamic_ncols=True)
         self._window_start = (self.step, time.perf_counter())
         interrupt = StepBoundaryInterrupt()
@@ -259,6 +297,11 @@ class Trainer:
         finally:
             bar.close()
         return {"step": self.step, **self.last_metrics, **{f"eval/{k}": v for k, v in self.last_eval.items()}}
+
+    def _say(self, line: str) -> None:
+        """Print a progress line once (rank 0 only under torchrun)."""
+        if self.is_main:
+            print(line, flush=True)
 
     def _evaluate_or_save(self) -> None:
         """:meth:`run_evaluation`; when it fails, first a checkpoint of this step marked ``eval_pending`` (unless
@@ -290,7 +333,8 @@ class Trainer:
             how = "saved" if saved_step == self.step else "is the last one (interrupted mid-step, nothing saved)"
             msg = (f"interrupted at step {self.step}; checkpoint {latest} (step {saved_step}) {how}. "
                    f"Resume with: {resume_command()}")
-        print(f"\n[rl4d] {msg}", file=sys.stderr, flush=True)
+        if self.is_main:
+            print(f"\n[rl4d] {msg}", file=sys.stderr, flush=True)
         return TrainingInterrupted(msg)
 
     def _next_batch(self):
@@ -305,20 +349,34 @@ class Trainer:
                 batch = next(self._iterator)
             except StopIteration:
                 raise ValueError("the batch source yielded no batches") from None
+        if self._rows is not None:
+            batch = self._rank_rows(batch)
         if hasattr(batch, "to"):
             batch = batch.to(self.device, non_blocking=True)
         return batch
+
+    def _rank_rows(self, batch):
+        """Under torchrun: this rank's rows of a global batch (or the source's own share, checked)."""
+        per_rank = self.cfg.batch_size // self.world_size
+        rows = batch.shape[0] if getattr(batch, "shape", None) else None
+        want = self.cfg.batch_size if self._shard_batches else per_rank
+        if rows != want:
+            what = "global batches of train.batch_size" if self._shard_batches else "this rank's share"
+            raise ValueError(f"under torchrun the batch source must yield {what} ({want} rows), got {rows}")
+        return batch[self._rows] if self._shard_batches else batch
 
     def train_step(self, batch) -> dict[str, float]:
         """One optimiser step; returns the loss terms (floats). Raises NonFiniteLossError before any update."""
         self.model.train()
         self.loss_module.train()
+        if self.rank > 0:  # rank 0 keeps the run's checkpointed RNG stream; the others re-seed per step
+            seed_everything(distributed.rank_step_seed(self.cfg.seed, self.step))
         if hasattr(self.loss_module, "set_step"):
             self.loss_module.set_step(self.step)
         autocast = (torch.autocast("cuda", dtype=torch.bfloat16 if self.amp == "bf16" else torch.float16)
                     if self.amp != "none" else torch.autocast(self.device.type, enabled=False))
         with autocast:
-            out = self.loss_module(batch)
+            out = self.forward_loss(batch)
         loss_keys = [k for k in out.keys() if isinstance(k, str) and k.startswith("loss_")]
         if not loss_keys:
             raise KeyError(f"loss module returned no 'loss_*' entries; got keys {list(out.keys())}")
@@ -330,7 +388,9 @@ class Trainer:
                                  "(reduce inside the loss module)")
             terms.append(v.float().reshape(()))
         stacked = torch.stack(terms)
-        values = stacked.detach().cpu()  # one host sync per step: the finiteness check must precede the update
+        # one host sync per step: the finiteness check must precede the update; the mean over ranks makes every
+        # rank see the same values (and stop at the same step)
+        values = distributed.all_mean(stacked.detach()).cpu()
         if not torch.isfinite(values).all():
             bad = {k: float(x) for k, x in zip(loss_keys, values.tolist()) if not math.isfinite(x)}
             raise NonFiniteLossError(
@@ -404,12 +464,14 @@ class Trainer:
             restore_rng_state(rng)
             self.model.train(was_training)
         scalars = {k: v for k, v in result.items() if isinstance(v, (int, float, bool))}
+        self.last_eval = scalars
+        if not self.is_main:  # every rank evaluated its share of the episodes; rank 0 writes the result
+            return result
         self.logger.log({f"eval/{k}": v for k, v in scalars.items()}, step=self.step)
         if result.get("video"):
             self.logger.log_video(result["video"], step=self.step)
         with open(self.run_dir / "evals.jsonl", "a") as f:
             f.write(json.dumps({"step": self.step, **scalars}) + "\n")
-        self.last_eval = scalars
         return result
 
     # -------------------------------------------------------------------------------------------------------
@@ -428,7 +490,10 @@ class Trainer:
 
     def save_checkpoint(self, eval_pending: bool = False) -> Path:
         """Checkpoint the current step; ``eval_pending`` marks a step whose evaluation did not finish (Ctrl-C),
-        so the resumed run evaluates it first."""
+        so the resumed run evaluates it first. Under torchrun only rank 0 writes (the ranks hold the same
+        weights); the others return the path it writes."""
+        if not self.is_main:
+            return self.checkpoints.directory / f"step_{self.step:08d}"
         path = self.checkpoints.save(self.step, self.modules, dict(self._state(), eval_pending=eval_pending),
                                      ema_model=self.ema.model if self.ema is not None else None,
                                      extra_meta={"total_steps": self.total_steps})
@@ -447,7 +512,7 @@ class Trainer:
         if path is None:
             path, state = self.checkpoints.load_newest(self.modules, ema_model=ema_model)
             if path is None:
-                print(f"[rl4d] no checkpoint in {self.checkpoints.directory}; starting fresh", flush=True)
+                self._say(f"[rl4d] no checkpoint in {self.checkpoints.directory}; starting fresh")
                 return False
         else:
             path = Path(path)
@@ -478,8 +543,9 @@ class Trainer:
         restore_rng_state(state["rng"])
         self._elapsed_before = float(state.get("elapsed_s", 0.0))
         self._eval_pending = bool(state.get("eval_pending", False))
-        self._drop_replayed_records()
-        print(f"[rl4d] resumed from {path} at step {self.step}", flush=True)
+        if self.is_main:
+            self._drop_replayed_records()
+        self._say(f"[rl4d] resumed from {path} at step {self.step}")
         return True
 
     def _drop_replayed_records(self) -> None:
