@@ -64,3 +64,32 @@ def test_fast_path_same_outputs_and_grads(horizon):
         for p in list(fast.parameters()) + list(ref.parameters()):
             p.data.mul_(1.1)
         assert torch.allclose(fast(x, t, c), ref(x, t, c), atol=1e-4)
+
+
+def test_horizon_drops_padding_only_taps_from_the_parameters():
+    """Built for horizon 4, the length-1 and length-2 levels keep 1 and 3 taps as parameters: fewer weights, the
+    same outputs and gradients of the kept taps as the full layout, state dicts loading both ways, and a clear error
+    for a longer sequence than the one the taps were dropped for."""
+    torch.manual_seed(0)
+    full = ConditionalUnet1D(5, 8, 16, (16, 32, 64), fast_short_conv=False)
+    trim = ConditionalUnet1D(5, 8, 16, (16, 32, 64), horizon=4)
+    trim.load_state_dict(full.state_dict())  # full layout -> trimmed (an old checkpoint)
+    assert sum(p.numel() for p in trim.parameters()) < 0.7 * sum(p.numel() for p in full.parameters())
+    assert {m.weight.shape[-1] for m in trim.modules() if hasattr(m, "full_kernel_size")} == {1, 3, 5}
+    x, t, c = torch.randn(4, 4, 5), torch.randint(0, 100, (4,)), torch.randn(4, 8)
+    out_full, out_trim = full(x, t, c), trim(x, t, c)
+    assert torch.allclose(out_full, out_trim, atol=1e-5)
+    out_full.square().sum().backward()
+    out_trim.square().sum().backward()
+    for (name, pf), pt in zip(full.named_parameters(), trim.parameters()):
+        k_full, k_trim = pf.shape[-1], pt.shape[-1]
+        cut = (k_full - k_trim) // 2 if pf.ndim == 3 and k_full != k_trim else 0
+        grad = pf.grad[..., cut: k_full - cut] if cut else pf.grad
+        assert torch.allclose(grad, pt.grad, atol=1e-4, rtol=1e-4), name
+        if cut:  # the dropped taps only ever met zero padding: their gradient was exactly zero
+            assert pf.grad[..., :cut].abs().max() == 0
+    back = ConditionalUnet1D(5, 8, 16, (16, 32, 64), fast_short_conv=False)
+    back.load_state_dict(trim.state_dict())  # trimmed -> full layout (zeros in the dropped taps)
+    assert torch.equal(back(x, t, c), out_full.detach()) or torch.allclose(back(x, t, c), out_full, atol=1e-6)
+    with pytest.raises(ValueError, match="built for horizon 4"):
+        trim(torch.randn(1, 8, 5), 0, torch.randn(1, 8))

@@ -120,22 +120,58 @@ class ShortConvTranspose1d(nn.ConvTranspose1d):
 
 
 class SameConv1d(nn.Conv1d):
-    """Stride-1 'same' Conv1d that skips padding-only taps on short inputs (same parameters and state_dict).
+    """Stride-1 'same' Conv1d that skips padding-only taps on short inputs.
 
-    Inside :meth:`ConditionalUnet1D.reuse_kernels` (one action chunk's denoising loop, no gradients) the trimmed
-    kernels are built once and reused at every step; outside it they are sliced at each call, so weight updates
-    (optimiser, EMA, ``load_state_dict``) can never meet a stale copy.
+    With ``max_length`` (the longest sequence this layer will see, known from the policy's horizon) and ``fast``,
+    the taps that can only ever multiply zero padding are not even parameters: a size-5 kernel on a length-1
+    level keeps its centre tap only (at DP3's horizon 4 that drops ~65 % of the paper UNet's weights, which would
+    get zero gradient yet be updated by AdamW, averaged by EMA and checkpointed). The output is the same; state
+    dicts of either layout load into the other (the full layout's extra taps are sliced off on load, and a trimmed
+    kernel loads into a full layer with zeros in the missing taps), so old checkpoints keep loading.
+
+    Inside :meth:`ConditionalUnet1D.reuse_kernels` (one action chunk's denoising loop, no gradients) kernels
+    trimmed further for the input length are built once and reused at every step; outside it they are sliced at
+    each call, so weight updates (optimiser, EMA, ``load_state_dict``) can never meet a stale copy.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, fast: bool = True):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, fast: bool = True,
+                 max_length: int | None = None):
         if kernel_size % 2 != 1:
             raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}")
+        if max_length is not None and max_length < 1:
+            raise ValueError(f"max_length must be >= 1, got {max_length}")
         super().__init__(in_channels, out_channels, kernel_size, padding=kernel_size // 2)
+        stored = kernel_size
+        if fast and max_length is not None:
+            stored = 2 * min(kernel_size // 2, max_length - 1) + 1
+        if stored < kernel_size:  # initialised in the full layout (same init and RNG draws), then the centre kept
+            cut = (kernel_size - stored) // 2
+            self.weight = nn.Parameter(self.weight.detach()[:, :, cut: cut + stored].clone())
+            self.kernel_size, self.padding = (stored,), (stored // 2,)
         self.fast = fast
+        self.full_kernel_size = kernel_size
+        self.max_length = max_length if stored < kernel_size else None  # a limit only when taps were dropped
         self.kernel_cache: dict[int, tuple[torch.Tensor, int]] | None = None  # {length: (kernel, used)}
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        key = prefix + "weight"
+        weight = state_dict.get(key)
+        mine = self.weight.shape[-1]
+        if weight is not None and weight.ndim == 3 and weight.shape[-1] != mine and weight.shape[-1] % 2 == 1:
+            state_dict = dict(state_dict)
+            if weight.shape[-1] > mine:  # full layout -> trimmed: keep the centre taps
+                cut = (weight.shape[-1] - mine) // 2
+                state_dict[key] = weight[:, :, cut: cut + mine]
+            else:  # trimmed -> full: the dropped taps were never used, zeros keep the same output
+                pad = (mine - weight.shape[-1]) // 2
+                state_dict[key] = F.pad(weight, (pad, pad))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         length = x.shape[-1]
+        if self.max_length is not None and length > self.max_length:
+            raise ValueError(f"this conv was built for sequences of length <= {self.max_length} (its padding-only "
+                             f"taps were dropped), got length {length}")
         if not self.fast or length > SHORT_LENGTH:
             return super().forward(x)
         if self.kernel_cache is None or torch.is_grad_enabled():
@@ -166,17 +202,20 @@ class SinusoidalPosEmb(nn.Module):
 class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, ``[B, C_in, T] -> [B, C_out, T]``."""
 
-    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int, fast: bool = True):
-        super().__init__(SameConv1d(c_in, c_out, kernel_size, fast), nn.GroupNorm(n_groups, c_out), nn.Mish())
+    def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int, fast: bool = True,
+                 max_length: int | None = None):
+        super().__init__(SameConv1d(c_in, c_out, kernel_size, fast, max_length), nn.GroupNorm(n_groups, c_out),
+                         nn.Mish())
 
 
 class ConditionalResidualBlock1D(nn.Module):
     """Two Conv1dBlocks with FiLM (per-channel scale and bias from the condition) after the first one."""
 
-    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int, fast: bool = True):
+    def __init__(self, c_in: int, c_out: int, cond_dim: int, kernel_size: int, n_groups: int, fast: bool = True,
+                 max_length: int | None = None):
         super().__init__()
-        self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups, fast)
-        self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups, fast)
+        self.block1 = Conv1dBlock(c_in, c_out, kernel_size, n_groups, fast, max_length)
+        self.block2 = Conv1dBlock(c_out, c_out, kernel_size, n_groups, fast, max_length)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * c_out))
         self.residual = ShortConv1d(c_in, c_out, 1, fast=fast) if c_in != c_out else nn.Identity()
         self.c_out = c_out
@@ -201,6 +240,9 @@ class ConditionalUnet1D(nn.Module):
         n_groups: GroupNorm groups (8); must divide every width.
         blocks_per_level: residual blocks per level and in the middle: 2 (DP/DP3) or 1 (a lighter UNet).
         fast_short_conv: skip zero-padding-only taps on short sequences (same math, faster on CPU).
+        horizon: the sequence length T the network will denoise; with ``fast_short_conv`` the conv taps that
+            can only meet zero padding at this length are not created (fewer parameters, same output; state dicts
+            of the full layout still load). None: every level keeps full kernels (any valid horizon).
     """
 
     def __init__(
@@ -213,6 +255,7 @@ class ConditionalUnet1D(nn.Module):
         n_groups: int = 8,
         fast_short_conv: bool = True,
         blocks_per_level: int = 2,
+        horizon: int | None = None,
     ):
         super().__init__()
         if blocks_per_level not in (1, 2):
@@ -229,6 +272,13 @@ class ConditionalUnet1D(nn.Module):
         self._film_cat: tuple | None = None
         self._planned: tuple | None = None  # (global_cond, {timestep: per-block FiLM outputs})
         self.n_downsamples = len(down_dims) - 1
+        if horizon is not None:
+            self.check_horizon(horizon)
+        self.horizon = horizon
+
+        def length(level: int) -> int | None:  # sequence length at a level (0 = full horizon)
+            return None if horizon is None else horizon // 2 ** level
+
         dsed = diffusion_step_embed_dim
         self.step_encoder = nn.Sequential(
             SinusoidalPosEmb(dsed), nn.Linear(dsed, dsed * 4), nn.Mish(), nn.Linear(dsed * 4, dsed)
@@ -242,23 +292,27 @@ class ConditionalUnet1D(nn.Module):
         for i, (c_in, c_out) in enumerate(in_out):
             last = i == len(in_out) - 1
             self.down_modules.append(nn.ModuleList([
-                ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g, f),
-                ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f) if blocks_per_level == 2 else None,
+                ConditionalResidualBlock1D(c_in, c_out, cond_dim, k, g, f, length(i)),
+                ConditionalResidualBlock1D(c_out, c_out, cond_dim, k, g, f, length(i)) if blocks_per_level == 2
+                else None,
                 ShortConv1d(c_out, c_out, 3, stride=2, padding=1, fast=f) if not last else nn.Identity(),
             ]))
         mid = down_dims[-1]
         self.mid_modules = nn.ModuleList([
-            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f) for _ in range(blocks_per_level)
+            ConditionalResidualBlock1D(mid, mid, cond_dim, k, g, f, length(self.n_downsamples))
+            for _ in range(blocks_per_level)
         ])
         self.up_modules = nn.ModuleList()
-        for c_in, c_out in reversed(in_out[1:]):
+        for j, (c_in, c_out) in enumerate(reversed(in_out[1:])):  # up module j runs at the level n - j
+            level = self.n_downsamples - j
             self.up_modules.append(nn.ModuleList([
-                ConditionalResidualBlock1D(c_out * 2, c_in, cond_dim, k, g, f),
-                ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f) if blocks_per_level == 2 else None,
+                ConditionalResidualBlock1D(c_out * 2, c_in, cond_dim, k, g, f, length(level)),
+                ConditionalResidualBlock1D(c_in, c_in, cond_dim, k, g, f, length(level)) if blocks_per_level == 2
+                else None,
                 ShortConvTranspose1d(c_in, c_in, 4, stride=2, padding=1, fast=f),
             ]))
         start = down_dims[0]
-        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f), ShortConv1d(start, input_dim, 1, fast=f))
+        self.final_conv = nn.Sequential(Conv1dBlock(start, start, k, g, f, length(0)), ShortConv1d(start, input_dim, 1, fast=f))
 
     @contextlib.contextmanager
     def reuse_kernels(self):
@@ -314,6 +368,9 @@ class ConditionalUnet1D(nn.Module):
         if sample.ndim != 3 or sample.shape[-1] != self.input_dim:
             raise ValueError(f"sample must be [B, T, {self.input_dim}], got {tuple(sample.shape)}")
         self.check_horizon(sample.shape[1])
+        if self.horizon is not None and self.fast_short_conv and sample.shape[1] > self.horizon:
+            raise ValueError(f"this UNet was built for horizon {self.horizon} (conv taps that only meet zero padding "
+                             f"at that length were dropped), got a sequence of length {sample.shape[1]}")
         batch = sample.shape[0]
         if not torch.is_tensor(timestep):
             timestep = torch.tensor([timestep], device=sample.device)
