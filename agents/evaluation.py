@@ -7,7 +7,9 @@
              every copy is done (reset at the start of the wave)  ->  each copy's episode = its frames up to its
              first ``done`` (the step limit, or its first success with ``cfg.end_at_success``)
 
-so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Per episode:
+so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Under torchrun the
+ranks split the waves (rank r runs waves r, r + W, ...) and every rank gets all the episodes back in episode order
+(``all_gather_object``); only rank 0 writes the JSON file (wave 0, the video's, is always rank 0's). Per episode:
 ``success`` (``success_rate``): with ``cfg.end_at_success`` (default) the episode ends at its first success
 frame (``TerminateOnSuccess``), so this counts episodes that reach the goal; otherwise success at its last step
 (then ``success_rate_last_step`` too). Also recorded: success at any step (``success_rate_any``), return and
@@ -38,6 +40,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
 
+from agents.training import distributed
 from agents.training.config import EvalConfig
 
 __all__ = ["Evaluator", "best_k_label", "evaluate_policy", "make_shifted_env", "metric_scale", "results_table",
@@ -198,13 +201,14 @@ class Evaluator:
         episodes: list[dict[str, Any]] = []
         video = None
         waves, rollout_s = cfg.episodes // n, 0.0
+        my_waves = range(distributed.rank(), waves, distributed.world_size())  # all of them in one process
         what = "evaluation" if step is None else f"evaluation at step {step}"
-        bar = tqdm(total=cfg.episodes, desc="eval" if step is None else f"eval step {step}", unit="ep",
-                   disable=not self.progress, dynamic_ncols=True)
+        bar = tqdm(total=len(my_waves) * n, desc="eval" if step is None else f"eval step {step}", unit="ep",
+                   disable=not (self.progress and distributed.is_main()), dynamic_ncols=True)
         workers = []
         try:
             iterator = iter(collector)
-            for wave in range(waves):
+            for wave in my_waves:
                 wave_seed = cfg.seed + wave * n  # copy j: wave_seed + j (see _ConsecutiveSeeds)
                 collector.set_seed(wave_seed)
                 workers = worker_processes(env)  # started by now; TorchRL drops its list when one dies
@@ -233,6 +237,7 @@ class Evaluator:
             collector.shutdown(close_env=False)
             del collector
         self._calls += 1
+        episodes, rollout_s = _gather_episodes(episodes, rollout_s)
         result = {
             "success_rate": float(np.mean([e["success"] for e in episodes])),
             "success_rate_any": float(np.mean([e["success_any"] for e in episodes])),
@@ -246,7 +251,7 @@ class Evaluator:
         }
         if not cfg.end_at_success:  # with end_at_success an episode has no step after its success to score
             result["success_rate_last_step"] = result["success_rate"]
-        if self.out_dir is not None:
+        if self.out_dir is not None and distributed.is_main():
             self.out_dir.mkdir(parents=True, exist_ok=True)
             name = f"eval_step_{step:08d}.json" if step is not None else f"eval_{self._calls:04d}.json"
             (self.out_dir / name).write_text(json.dumps({"step": step, **result}, indent=2) + "\n")
@@ -312,6 +317,16 @@ class Evaluator:
         frames = torch.cat([traj.get("pixels")[: end + 1], traj.get(("next", "pixels"))[end: end + 1]])
         name = f"video_step_{step:08d}" if step is not None else f"video_{self._calls:04d}"
         return save_video(frames, self.out_dir / name, fps=self.cfg.video_fps)
+
+
+def _gather_episodes(episodes: list[dict[str, Any]], rollout_s: float) -> tuple[list[dict[str, Any]], float]:
+    """Every rank's episode records in episode order (wave, then copy) and the ranks' summed rollout seconds; the
+    inputs unchanged in one process."""
+    if distributed.world_size() == 1:
+        return episodes, rollout_s
+    shares = distributed.gather_objects((episodes, rollout_s))
+    merged = sorted((e for share, _ in shares for e in share), key=lambda e: (e["wave"], e["copy"]))
+    return merged, sum(s for _, s in shares)
 
 
 def evaluate_policy(model: nn.Module, env_factory: Callable[[], EnvBase], cfg: EvalConfig,

@@ -8,6 +8,11 @@ The data flows one way::
 
 A recipe only defines its config dataclass (an :class:`ImitationConfig` subclass with a ``model`` field), its
 presets and a ``build_agent(cfg, shapes, action_dim) -> AgentParts`` function, then calls :func:`run_imitation`.
+
+Under ``torchrun --nproc_per_node N recipes/<recipe>.py ...`` every rank runs this same function
+(``agents/training/distributed.py``): rank 0 claims the run dir and collects (caches) the demos first, each rank
+builds only its share of every global batch, all ranks evaluate their share of the episodes, and only rank 0 writes
+pictures, logs and results (``docs/scaling.md``).
 """
 
 from __future__ import annotations
@@ -174,8 +179,11 @@ class EvaluationWithPictures:
 
         from agents.evaluation import _read_evals
         from agents.run_curves import save_run_curves
+        from agents.training import distributed
 
         result = self.evaluator(model, step=step)
+        if not distributed.is_main():  # every rank evaluates its share; rank 0 draws
+            return result
         try:
             earlier = _read_evals(self.run_dir) if (self.run_dir / "evals.jsonl").exists() else []
             by_step = {int(e["step"]): e for e in earlier}
@@ -237,13 +245,18 @@ def run_imitation(
         data_keys: observation keys recorded in the demos (everything the agent or its world model reads);
             the model's ``clock_key`` (DP3/DP4 with the episode clock on) is added to them.
     """
+    import contextlib
+
+    from agents.training import distributed
     from agents.training.trainer import resolve_device
     from envs.tasks import get_task
 
     get_task(cfg.task)  # an unknown task is a one-line error before any folder is made
-    resolve_device(cfg.train.device)
-    with claim_run_dir(cfg.run_dir, agent=cfg.agent, config=cfg, resume=cfg.train.resume,
-                       overwrite=cfg.train.overwrite):
+    distributed.init_distributed(resolve_device(cfg.train.device), cfg.train.dist_timeout_s)  # torchrun only
+    distributed.rank_share(cfg.train.batch_size)  # a global batch the ranks cannot split is refused here
+    claim = (claim_run_dir(cfg.run_dir, agent=cfg.agent, config=cfg, resume=cfg.train.resume,
+                           overwrite=cfg.train.overwrite) if distributed.is_main() else contextlib.nullcontext())
+    with claim:
         return _run_claimed(cfg, build_agent, data_keys)
 
 
@@ -253,7 +266,7 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
 
     from agents.evaluation import Evaluator, results_table, summarize_runs
     from agents.receding_horizon import RecedingHorizonPolicy
-    from agents.training import RunLogger, StepSeededBatches, Trainer, config_to_dict
+    from agents.training import RunLogger, StepSeededBatches, Trainer, config_to_dict, distributed
     from agents.training.trainer import apply_num_threads, resolve_device, seed_everything
     from encoders.clock import clock_keys
 
@@ -265,20 +278,22 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
 
     seed_everything(cfg.train.seed)
     run_dir = Path(cfg.run_dir)
-    device = resolve_device(cfg.train.device)
+    device = distributed.rank_device(resolve_device(cfg.train.device))
     timings: dict[str, float] = {}
 
     # 1. demonstrations (cached by task, observations, sizes, episodes and seed)
     t0 = time.perf_counter()
     demo_obs = _env_observations(data_keys, with_pixels=False)
-    if cfg.data.source == "expert":
-        demos = collect_demos(
-            cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
-            min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
-            max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise, rebuild=cfg.data.rebuild,
-        )
-    else:
-        demos = _imported_demos(cfg, data_keys)
+    with distributed.main_first():  # under torchrun rank 0 collects and caches, the others then read the cache
+        if cfg.data.source == "expert":
+            demos = collect_demos(
+                cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
+                min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
+                max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise,
+                rebuild=cfg.data.rebuild and distributed.is_main(),
+            )
+        else:
+            demos = _imported_demos(cfg, data_keys)
     timings["demos_s"] = time.perf_counter() - t0
 
     # 2. agent, normalisers fitted on the demonstrations
@@ -287,7 +302,8 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     parts = build_agent(cfg.model, shapes, action_dim)
     parts.policy.fit_normalizers(demos.data)
 
-    # 3. training windows (resumable: the batch of step i depends only on (seed, i))
+    # 3. training windows (resumable: the batch of step i depends only on (seed, i)); under torchrun each rank
+    #    builds only its rows of the global batch (all of it in one process)
     from envs.window_sampler import WindowSampler
 
     policy = parts.policy
@@ -297,10 +313,11 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
         seed=cfg.train.seed, device=device, n_action_steps=policy.n_action_steps,
     )
     batch_size = cfg.train.batch_size
+    rows = distributed.rank_share(batch_size)
 
     def sample(generator: torch.Generator):
         windows = torch.randint(sampler.num_windows, (batch_size,), generator=generator)
-        return sampler.batch(windows)
+        return sampler.batch(windows[rows])
 
     batches = StepSeededBatches(sample, seed=cfg.train.seed, length=max(1, sampler.num_windows // batch_size))
 
@@ -313,14 +330,17 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     evaluate = EvaluationWithPictures(evaluator, run_dir, title=f"{cfg.agent} {cfg.task} seed {cfg.train.seed}",
                                       hook=parts.on_evaluation and functools.partial(
                                           parts.on_evaluation, run_dir, policy, parts.loss, sampler))
-    logger = RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg))
+    logger = (RunLogger(run_dir, cfg.wandb, config=config_to_dict(cfg)) if distributed.is_main()
+              else distributed.NullLogger(run_dir))
 
     # 5. train
     try:
         trainer = Trainer(policy, parts.loss, batches, cfg.train, run_dir, evaluate=evaluate, logger=logger,
-                          agent=cfg.agent, config=cfg)
+                          agent=cfg.agent, config=cfg, shard_batches=False)
         fit_summary = trainer.fit()
         timings["train_and_eval_s"] = trainer.elapsed_s  # summed over the processes of a resumed run
+        if not distributed.is_main():
+            return {"rank": distributed.rank(), "fit": fit_summary}
         if parts.after_training is not None:
             parts.after_training(run_dir, trainer.ema_model, parts.loss, sampler)
     finally:
