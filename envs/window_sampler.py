@@ -17,7 +17,7 @@ action and are flagged in ``action_is_pad`` (before the start as well as after t
 the expert at that time). ``next_obs`` is ``o_{t+1}``, which always exists because the final observation of each
 episode is stored (row ``L``, ``is_terminal_obs=True``); ``next_is_pad`` is ``True`` only for data without it.
 
-Why a plain iterator and not a ``torchrl.data.Sampler``: a replay-buffer sampler returns *one* index into the
+Why a gatherer of its own and not a ``torchrl.data.Sampler``: a replay-buffer sampler returns *one* index into the
 storage, and the buffer then gathers every key at every index. This batch has three time extents (``To`` obs
 frames, ``Tp`` actions, one next frame), so a sampler would have to fetch all ``Tp`` (+1) frames of the point
 clouds/images and drop most of them -- that over-fetch is a large part of why ``SliceSampler`` is slow here.
@@ -28,8 +28,7 @@ for a DP3-shaped batch on the project CPU (``benchmarks/sampler_speed.py``).
 
 from __future__ import annotations
 
-import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -141,7 +140,6 @@ class WindowSampler:
         episodes: episode ids to draw windows from (e.g. the train part of :func:`split_episodes`).
         in_memory: copy the needed columns into one in-memory TensorDict on ``device`` (default: when it is
             under ``max_in_memory_bytes``); otherwise gather from the (memory-mapped) table and move batches.
-        drop_last: ``__iter__`` drops a last incomplete batch of an epoch.
     """
 
     def __init__(
@@ -159,7 +157,6 @@ class WindowSampler:
         action_key: NestedKey = "action",
         in_memory: bool | None = None,
         max_in_memory_bytes: int = 8 << 30,
-        drop_last: bool = True,
     ):
         if n_obs_steps < 1 or horizon < 1:
             raise ValueError(f"n_obs_steps and horizon must be >= 1, got {n_obs_steps}, {horizon}")
@@ -193,7 +190,7 @@ class WindowSampler:
                 )
 
         self.n_obs_steps, self.horizon, self.n_action_steps = n_obs_steps, horizon, n_action_steps
-        self.batch_size, self.drop_last = batch_size, drop_last
+        self.batch_size = batch_size
         self.device = torch.device(device)
 
         layout = episode_table(table)
@@ -242,11 +239,6 @@ class WindowSampler:
     @property
     def num_windows(self) -> int:
         return int(self._start.numel())
-
-    def __len__(self) -> int:
-        """Batches per epoch (one pass over all windows)."""
-        n = self.num_windows
-        return n // self.batch_size if self.drop_last else math.ceil(n / self.batch_size)
 
     def window_rows(self, windows: torch.Tensor) -> dict[str, torch.Tensor]:
         """Row indices and pad masks for window ids ``[B]``: ``obs [B,To]``, ``action [B,Tp]``,
@@ -312,12 +304,6 @@ class WindowSampler:
     def sample(self, batch_size: int | None = None) -> TensorDict:
         """Next batch from an endless stream of shuffled epochs (continues across epoch boundaries)."""
         return self.batch(self._next_windows(batch_size or self.batch_size))
-
-    def __iter__(self) -> Iterator[TensorDict]:
-        """One epoch: every window once (in a fresh shuffled order), ``len(self)`` batches."""
-        order = torch.randperm(self.num_windows, generator=self._generator)
-        for i in range(len(self)):
-            yield self.batch(order[i * self.batch_size : (i + 1) * self.batch_size])
 
 
 def _key_tuple(key: NestedKey) -> tuple[str, ...]:

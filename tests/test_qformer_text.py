@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from encoders.diffuview.qformer import FiLMQFormer, sincos_2d
-from encoders.diffuview.text import CLIPTextEncoder, HashTextEncoder, MiniLMTextEncoder, make_text_encoder
+from encoders.diffuview.text import HashTextEncoder, MiniLMTextEncoder, make_text_encoder
 
 torch.set_num_threads(1)
 FEATS = [torch.randn(2, 64, 4, 4), torch.randn(2, 32, 8, 8)]
@@ -49,7 +49,7 @@ def test_hash_encoder_deterministic_and_explicit_only():
     torch.testing.assert_close(enc.encode(["x"]), HashTextEncoder(8).encode("x"))
     assert not torch.allclose(enc.encode("x"), enc.encode("y"))
     with pytest.raises(ValueError):
-        make_text_encoder("clip")  # needs a path, never falls back
+        make_text_encoder("clip")  # no CLIP weights here: unknown, never a fallback
     with pytest.raises(ValueError):
         make_text_encoder("bert")
 
@@ -65,46 +65,3 @@ def test_minilm_loads_offline_and_caches():
     assert len(enc._cache) == 2
     door2 = enc.encode("open a door")[0]
     assert door2 @ emb[0] > door2 @ emb[1]  # real semantics, unlike the hash fallback
-
-
-def _tiny_clip_dir(path, n_extra):
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
-
-    vocab = {}
-    for c in (chr(i) for i in range(33, 127)):
-        vocab[c] = len(vocab)
-        vocab[c + "</w>"] = len(vocab)
-    for i in range(n_extra):
-        vocab[f"tok{i}</w>"] = len(vocab)
-    for special in ("<|startoftext|>", "<|endoftext|>"):
-        vocab[special] = len(vocab)
-    tok = CLIPTokenizer(vocab=vocab, merges=[])
-    tok.save_pretrained(path)
-    cfg = CLIPTextConfig(
-        vocab_size=len(vocab),
-        hidden_size=32,
-        intermediate_size=64,
-        num_hidden_layers=1,
-        num_attention_heads=2,
-        max_position_embeddings=64,
-        bos_token_id=vocab["<|startoftext|>"],
-        eos_token_id=vocab["<|endoftext|>"],
-        pad_token_id=vocab["<|endoftext|>"],
-    )
-    CLIPTextModel(cfg).save_pretrained(path)
-    return path
-
-
-def test_clip_encoder_from_local_path_and_refuses_fake_vocab(tmp_path):
-    with pytest.raises(FileNotFoundError):
-        CLIPTextEncoder.from_local_path(tmp_path / "missing")
-    enc = CLIPTextEncoder.from_local_path(_tiny_clip_dir(tmp_path / "big", 1200))
-    emb = enc.encode(["open the door", "hammer"])
-    assert emb.shape == (2, 32) and torch.isfinite(emb).all()
-    with pytest.raises(ValueError, match="tokens"):
-        CLIPTextEncoder.from_local_path(_tiny_clip_dir(tmp_path / "small", 0))
-    # a directory with only a config (what makes offline CLIPTokenizer return 2 tokens) is refused up front
-    (tmp_path / "cfg_only").mkdir()
-    (tmp_path / "cfg_only" / "config.json").write_text((tmp_path / "big" / "config.json").read_text())
-    with pytest.raises(FileNotFoundError):
-        CLIPTextEncoder.from_local_path(tmp_path / "cfg_only")

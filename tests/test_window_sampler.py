@@ -128,8 +128,8 @@ def test_deterministic_given_seed_and_epochs_cover_all_windows():
     assert torch.equal(xa["action"], xb["action"])
     assert not all(torch.equal(a.sample()["action"], c.sample()["action"]) for _ in range(3))
     full = WindowSampler(synthetic_table(), 2, 4, batch_size=1, seed=0)
-    seen = torch.cat([(bt["episode"] * 1000 + bt["step"]) for bt in full])
-    assert seen.numel() == full.num_windows == seen.unique().numel()
+    seen = torch.cat([(bt["episode"] * 1000 + bt["step"]) for bt in (full.sample() for _ in range(full.num_windows))])
+    assert seen.numel() == full.num_windows == seen.unique().numel()  # one epoch: every window once
 
 
 def test_episode_subset_and_split():

@@ -29,7 +29,6 @@ from encoders.diffuview.pretraining import (
 from encoders.diffuview.qformer import FiLMQFormer, sincos_2d
 from encoders.diffuview.synthetic import synthetic_multiview_batch
 from encoders.diffuview.text import (
-    CLIPTextEncoder,
     HashTextEncoder,
     MiniLMTextEncoder,
     TextEncoder,
@@ -38,7 +37,6 @@ from encoders.diffuview.text import (
 from encoders.diffuview.unet_encoder import DiffuViewUNetEncoder
 
 __all__ = [
-    "CLIPTextEncoder",
     "DiffuViewObservationEncoder",
     "DiffuViewUNetEncoder",
     "DiffusersVAELatent",
