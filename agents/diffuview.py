@@ -41,10 +41,13 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.dp3 import policy_and_loss_parts
+from agents.imitation import AgentParts, ImitationConfig
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet
 from agents.normalizer import MinMaxNormalizer
+from agents.registry import AgentSpec
 from agents.training.user_errors import MissingInputError
 from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
 from encoders.diffuview.observation import DiffuViewObservationEncoder
@@ -349,3 +352,35 @@ def make_diffuview_agent(cfg: DiffuViewConfig, shapes: Mapping[str, tuple[int, .
     )
     loss = CompositeLoss(DiffusionLoss(policy), [AuxiliaryLoss(MoEBalanceLoss(net), cfg.moe_balance_weight)])
     return policy, loss
+
+
+@dataclass
+class DiffuViewRunConfig(ImitationConfig):
+    """One DiffuView policy run (``recipes/diffuview.py``): task, demos, training, evaluation and the model."""
+
+    agent: str = "diffuview"
+    model: DiffuViewConfig = field(default_factory=DiffuViewConfig.quick)
+
+
+DATA_KEYS = ("agent_pos", *CAMERA_KEYS)
+"""What DiffuView's demos record: the state and one camera's RGB-D with its matrices."""
+
+
+def build_agent(model: DiffuViewConfig, shapes, action_dim: int, task: str | None = None) -> AgentParts:
+    """The registry's builder: policy and loss, with ``task``'s instruction embedded once (None: a zero
+    placeholder, for weights loaded afterwards)."""
+    instruction = None
+    if task is not None:
+        from envs.tasks import get_task
+
+        instruction = get_task(task).instruction  # == env.instruction; stored in the policy
+    return policy_and_loss_parts(*make_diffuview_agent(model, shapes, action_dim, instruction))
+
+
+def restore_agent(model: DiffuViewConfig, shapes, action_dim: int, task: str | None = None) -> AgentParts:
+    """The builder of a saved run: the same network, no pretrained file and no text model (the checkpoint holds the
+    backbone and the instruction embedding)."""
+    return build_agent(replace(model, pretrained=None), shapes, action_dim, task=None)
+
+
+AGENT = AgentSpec("diffuview", DiffuViewRunConfig, build_agent, DATA_KEYS, restore=restore_agent)

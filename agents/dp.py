@@ -5,14 +5,17 @@ Same parts as :mod:`agents.dp3`, with the point-cloud encoder swapped for :class
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
-from agents.dp3 import obs_shapes, state_encoders
+from agents.dp3 import obs_shapes, policy_and_loss_parts, state_encoders
+from agents.imitation import ImitationConfig
+from agents.registry import AgentSpec
 from agents.unet_diffusion import check_unet_diffusion_config
 
 if TYPE_CHECKING:  # the builder imports the networks: DPConfig (and a recipe's --help) stays torch-free
     from agents.diffusion_policy import DiffusionPolicy
+    from agents.imitation import AgentParts
     from agents.losses.diffusion_loss import DiffusionLoss
 
 
@@ -85,3 +88,23 @@ def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
     )
     policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     return policy, DiffusionLoss(policy)
+
+
+@dataclass
+class DPRunConfig(ImitationConfig):
+    """One Diffusion Policy run (``recipes/dp.py``): task, demos, training, evaluation and the model."""
+
+    agent: str = "dp"
+    model: DPConfig = field(default_factory=DPConfig.quick)
+
+
+DATA_KEYS = ("agent_pos", "pixels")
+"""What DP's demos record: the policy's inputs (the episode clock, when on, is added by ``run_imitation``)."""
+
+
+def build_agent(model: DPConfig, shapes, action_dim: int, task: str | None = None) -> AgentParts:
+    """The registry's builder: Diffusion Policy and its loss from per-step ``shapes`` (nothing of the task)."""
+    return policy_and_loss_parts(*make_dp_agent(model, shapes, action_dim))
+
+
+AGENT = AgentSpec("dp", DPRunConfig, build_agent, DATA_KEYS)

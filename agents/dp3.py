@@ -25,13 +25,16 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
+from agents.imitation import ImitationConfig
+from agents.registry import AgentSpec
 from agents.unet_diffusion import check_unet_diffusion_config
 
 if TYPE_CHECKING:  # the builders import the networks: DP3Config (and a recipe's --help) stays torch-free
     from agents.diffusion_policy import DiffusionPolicy
+    from agents.imitation import AgentParts
     from agents.losses.diffusion_loss import DiffusionLoss
 
 
@@ -142,3 +145,30 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
     )
     policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     return policy, DiffusionLoss(policy)
+
+
+@dataclass
+class DP3RunConfig(ImitationConfig):
+    """One DP3 run (``recipes/dp3.py``): task, demos, training, evaluation and the model."""
+
+    agent: str = "dp3"
+    model: DP3Config = field(default_factory=DP3Config.quick)
+
+
+DATA_KEYS = ("agent_pos", "point_cloud")
+"""What DP3's demos record: the policy's inputs (the episode clock, when on, is added by ``run_imitation``)."""
+
+
+def policy_and_loss_parts(policy, loss) -> AgentParts:
+    """``AgentParts`` of an agent without auxiliary losses: the sampler reads exactly the policy's inputs."""
+    from agents.imitation import AgentParts
+
+    return AgentParts(policy, loss, sampler_keys=policy.obs_encoder.obs_keys)
+
+
+def build_agent(model: DP3Config, shapes, action_dim: int, task: str | None = None) -> AgentParts:
+    """The registry's builder: DP3's policy and loss from per-step ``shapes`` (DP3 needs nothing of the task)."""
+    return policy_and_loss_parts(*make_dp3_agent(model, shapes, action_dim))
+
+
+AGENT = AgentSpec("dp3", DP3RunConfig, build_agent, DATA_KEYS)

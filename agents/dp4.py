@@ -20,12 +20,13 @@ RGB only), ``"rgbd"`` (3D loss, RGB + depth), ``"rgbd_dynamics"`` (full DP4).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 from agents.dp3 import DP3Config, obs_shapes, state_encoders
-from agents.imitation import AgentParts
+from agents.imitation import AgentParts, ImitationConfig
+from agents.registry import AgentSpec
 
 if TYPE_CHECKING:  # the builders import the networks: DP4Config (and a recipe's --help) stays torch-free
     from agents.diffusion_policy import DiffusionPolicy
@@ -240,14 +241,27 @@ def save_world_model_preview(run_dir, policy, loss: DP4Loss, sampler, samples: i
     return path
 
 
-def dp4_agent_parts(model: DP4Config, shapes, action_dim: int, task_box) -> AgentParts:
-    """A recipe's ``build_agent`` (bind ``task_box`` with ``functools.partial``): policy, loss, the sampler's
-    obs and next-obs keys, and the preview hook."""
-    policy, loss = make_dp4_agent(model, shapes, action_dim, task_box)
+def build_agent(model: DP4Config, shapes, action_dim: int, task: str) -> AgentParts:
+    """The registry's builder: policy and loss (the voxel grid and the Gaussians bounded by ``task``'s workspace
+    box), the sampler's obs and next-obs keys, and the preview hook."""
+    from envs.tasks import get_task  # the registry imports the simulators: only once a run starts
+
+    policy, loss = make_dp4_agent(model, shapes, action_dim, get_task(task).workspace_box)
     extra, next_keys = world_model_keys(model)
     keys = list(dict.fromkeys([*policy.obs_encoder.obs_keys, *extra]))
     return AgentParts(policy, loss, sampler_keys=keys, next_obs_keys=next_keys,
                       after_training=save_world_model_preview, on_evaluation=save_world_model_preview)
+
+
+@dataclass
+class DP4RunConfig(ImitationConfig):
+    """One DP4 run (``recipes/dp4.py``): task, demos, training, evaluation and the model."""
+
+    agent: str = "dp4"
+    model: DP4Config = field(default_factory=DP4Config.quick)
+
+
+AGENT = AgentSpec("dp4", DP4RunConfig, build_agent, DATA_KEYS)
 
 
 def __getattr__(name: str):
@@ -260,11 +274,13 @@ def __getattr__(name: str):
 
 
 __all__ = [
+    "AGENT",
     "DATA_KEYS",
     "WORLD_MODELS",
     "DP4Config",
     "DP4Loss",
-    "dp4_agent_parts",
+    "DP4RunConfig",
+    "build_agent",
     "make_dp4_agent",
     "make_world_model_loss",
     "save_world_model_preview",

@@ -22,7 +22,8 @@ print("exit", status, "heavy", [m for m in {heavy!r} if m in sys.modules], file=
 """
 
 
-@pytest.mark.parametrize("recipe", ["dp_metaworld", "dp3_metaworld", "dp3_adroit", "dp4_metaworld", "dp4_adroit"])
+@pytest.mark.parametrize("recipe", ["dp", "dp3", "dp4", "dp_metaworld", "dp3_metaworld", "dp3_adroit", "dp4_metaworld",
+                                    "dp4_adroit"])
 def test_help_lists_the_run_flags_and_imports_no_torch_or_simulator(recipe):
     path = f"recipes/{recipe}.py"
     out = subprocess.run([sys.executable, "-c", HELP.format(path=path, heavy=HEAVY)], capture_output=True, text=True,

@@ -109,7 +109,7 @@ def test_shipped_sweeps_name_a_real_recipe_and_valid_flags(sweep_file, monkeypat
     program = ROOT / spec["program"]
     assert program.exists(), f"{sweep_file.name}: program {spec['program']} does not exist"
     module = importlib.import_module(f"recipes.{program.stem}")
-    monkeypatch.setattr(module, "run_imitation", lambda cfg, *args, **kwargs: cfg)
+    monkeypatch.setattr("agents.imitation.run_imitation", lambda cfg, *args, **kwargs: cfg)
     for overrides in expand_sweep(spec):
         cfg = module.main(to_args(overrides))
         assert cfg.train.seed == overrides.get("train.seed", cfg.train.seed)

@@ -9,20 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import pytest
 import torch
 
-from agents.restore import find_config_class
-
 torch.set_num_threads(1)
-
-
-def test_config_class_is_found_for_module_and_script_runs():
-    module, cls = find_config_class("recipes.diffuview_metaworld.DiffuViewMetaWorldConfig")
-    assert cls.__name__ == "DiffuViewMetaWorldConfig" and hasattr(module, "restore_agent")
-    module2, cls2 = find_config_class("__main__.DP3MetaWorldConfig")  # a run started as `python recipes/...py`
-    assert module2.__name__ == "recipes.dp3_metaworld" and cls2.__name__ == "DP3MetaWorldConfig"
-    with pytest.raises(KeyError, match="NoSuchConfig"):
-        find_config_class("__main__.NoSuchConfig")
-    with pytest.raises(ValueError):
-        find_config_class("NoModule")
 
 
 def test_restore_needs_a_run_dir(tmp_path):

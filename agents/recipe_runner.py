@@ -1,0 +1,85 @@
+"""The one ``main`` behind every agent's recipe: any task, the suite's presets, the registry's builder.
+
+    run_agent_recipe("dp3", PRESETS, ["--task", "maniskill/PickCube-v1"])    # recipes/dp3.py
+    run_agent_recipe("dp3", PRESETS, argv, suite="adroit")                   # recipes/dp3_adroit.py
+
+``presets`` is ``{suite: {name: () -> config}}``: the suite (read from ``--task`` before the flags are parsed, or
+pinned by a named recipe such as ``dp3_adroit.py``) picks the presets, ``--preset`` one of them (``quick`` by
+default), and the flags override it. A bare ``--task`` name is qualified with the suite. Nothing here imports
+torch or a simulator before the flags are parsed, so ``--help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+__all__ = ["run_agent_recipe", "suite_preset", "task_suite"]
+
+
+def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **fields: Any) -> Any:
+    """A preset of ``config_class`` for ``suite``: the suite's default task and demo settings
+    (``envs.suite_defaults``), then ``data`` (``DataConfig`` fields) and the other ``fields`` (model, train, ...)."""
+    from agents.imitation import DataConfig
+    from envs.suite_defaults import suite_defaults
+
+    defaults = suite_defaults(suite)
+    data_config = DataConfig(**{"stop_after_success": defaults.stop_after_success, **data})
+    return config_class(task=defaults.default_task, data=data_config, **fields)
+
+
+def _task_flag(argv: Sequence[str]) -> str | None:
+    """The value of the last ``--task X`` / ``--task=X`` in argv (None when absent)."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == "--task" and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith("--task="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def task_suite(task: str) -> str:
+    """``"maniskill/PickCube-v1"`` -> ``"maniskill"``; a bare name (``"door"``) is looked up in the task registry
+    (which imports the simulators), an unknown one is the registry's one-line error."""
+    if "/" in task:
+        return task.split("/", 1)[0]
+    from envs.tasks import get_task
+
+    return get_task(task).suite
+
+
+def run_agent_recipe(agent: str, presets: Mapping[str, Mapping[str, Callable[[], Any]]],
+                     argv: Sequence[str] | None = None, *, suite: str | None = None, default_suite: str = "adroit",
+                     prepare: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+    """Parse a recipe's command line and run it (``agents.imitation.run_imitation``); returns the run's summary.
+
+    Args:
+        agent: a name in ``agents.registry`` (its config class, builder and demo keys).
+        presets: ``{suite: {preset name: () -> config}}``.
+        argv: the flags (None = ``sys.argv[1:]``).
+        suite: pin the suite (named recipes: their presets and bare-name qualification whatever ``--task`` says);
+            None = the suite of ``--task``, or ``default_suite`` without one.
+        prepare: ``cfg -> cfg`` run on the resolved config before the run (e.g. DiffuView's pretrained backbone).
+    """
+    import sys
+
+    from agents import imitation
+    from agents.registry import get_agent
+    from agents.training.config import parse_config
+    from agents.training.user_errors import ConfigError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    spec = get_agent(agent)
+    if suite is None:
+        task = _task_flag(argv)
+        suite = default_suite if task is None else task_suite(task)
+    if suite not in presets:
+        raise ConfigError(f"{agent} has no presets for the {suite!r} suite; suites: {sorted(presets)}")
+    cfg = parse_config(spec.config_class, presets[suite], argv, default_preset="quick")
+    cfg = imitation.resolve_run(cfg, suite=suite)
+    if prepare is not None:
+        cfg = prepare(cfg)
+    build = functools.partial(spec.build, task=cfg.task)
+    return imitation.run_imitation(cfg, build, data_keys=spec.data_keys)
