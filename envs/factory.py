@@ -119,6 +119,10 @@ def _make_sim(spec, seed, max_episode_steps) -> MujocoSim:
         from envs.metaworld import MetaWorldSim
 
         return MetaWorldSim(spec, seed=seed, max_episode_steps=max_episode_steps)
+    if spec.suite == "dmc":
+        from envs.dmc_env import DMCSim
+
+        return DMCSim(spec)
     raise ValueError(f"no env builder for suite {spec.suite!r}")  # pragma: no cover
 
 

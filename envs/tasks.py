@@ -151,7 +151,16 @@ def _maniskill_tasks() -> list[TaskSpec]:
     return maniskill_tasks()
 
 
-_REGISTRY: dict[str, TaskSpec] = {t.name: t for t in _ADROIT + _metaworld_tasks() + _maniskill_tasks()}
+def _dmc_tasks() -> list[TaskSpec]:
+    """The DeepMind Control Suite tasks ``dmc/<domain>-<task>`` (table, boxes, success rules: ``envs/dmc_tasks.py``)."""
+    from envs.dmc_tasks import dmc_tasks  # a static table: no dm_control import
+
+    return dmc_tasks()
+
+
+_REGISTRY: dict[str, TaskSpec] = {
+    t.name: t for t in _ADROIT + _metaworld_tasks() + _maniskill_tasks() + _dmc_tasks()
+}
 
 
 def list_tasks(suite: str | None = None) -> list[str]:
@@ -174,6 +183,10 @@ def get_task(name: str) -> TaskSpec:
         return _REGISTRY[matches[0]]
     if isinstance(name, str) and name.startswith("maniskill/"):
         _maniskill_name_error(name)
+    if isinstance(name, str) and name.startswith("dmc/"):
+        from envs.dmc_tasks import dmc_name_message
+
+        raise UnknownTaskError(dmc_name_message(name))
     close = difflib.get_close_matches(name, list(_REGISTRY), n=5, cutoff=0.5)
     hint = f" Did you mean one of {close}?" if close else ""
     raise UnknownTaskError(
