@@ -38,8 +38,9 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torch import nn
-from torchrl.envs import EnvBase, InitTracker, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 
+from agents.env_workers import EnvWorkerHung, WatchedParallelEnv, dead_worker_error, worker_processes
 from agents.training import distributed
 from agents.training.config import EvalConfig
 
@@ -129,7 +130,8 @@ class Evaluator:
         device: device of the policy (the envs stay on their own device).
         progress: a tqdm bar on stderr, updated after each wave (episodes done, successes so far).
 
-    A ``ParallelEnv`` worker that dies mid-evaluation raises :class:`agents.env_workers.EnvWorkerDied` naming it;
+    A ``ParallelEnv`` worker that dies mid-evaluation raises :class:`agents.env_workers.EnvWorkerDied` naming it,
+    one that hangs longer than ``cfg.step_timeout_s`` in a reset or step :class:`agents.env_workers.EnvWorkerHung`;
     after any failure the env copies are dropped (and rebuilt by the next call).
     """
 
@@ -153,7 +155,8 @@ class Evaluator:
             n = self.cfg.n_envs
             # Always a batched env (even for one copy): policies then see the same [n_envs, ...] layout.
             if self.cfg.parallel and n > 1:
-                self._env = ParallelEnv(n, self.env_factory, mp_start_method="spawn")
+                self._env = WatchedParallelEnv(n, self.env_factory, mp_start_method="spawn",
+                                               step_timeout_s=self.cfg.step_timeout_s)
             else:
                 self._env = SerialEnv(n, self.env_factory)
             self._env = _with_init_tracker(self._env)
@@ -187,8 +190,6 @@ class Evaluator:
         """
         from torchrl.collectors import Collector
         from tqdm.auto import tqdm
-
-        from agents.env_workers import dead_worker_error, worker_processes
 
         cfg, env = self.cfg, self.env
         policy = self.policy_factory(model) if self.policy_factory is not None else model
@@ -226,6 +227,10 @@ class Evaluator:
                     video = self._save_first_video(rollout[0], episodes[-n]["length"] - 1, step)
                 bar.update(n)
                 bar.set_postfix(success=f"{sum(e['success'] for e in episodes)}/{len(episodes)}")
+        except EnvWorkerHung as err:
+            self._discard_env()
+            raise EnvWorkerHung(f"{what} (wave {len(episodes) // n + 1} of {waves}) stopped: {err} "
+                                "(eval.step_timeout_s; raise it if the env is only slow)") from err
         except Exception as err:
             died = dead_worker_error(workers, f"{what} (wave {len(episodes) // n + 1} of {waves})")
             self._discard_env()

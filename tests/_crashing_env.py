@@ -1,13 +1,14 @@
 """A tiny TorchRL env for the evaluation-failure tests: it counts steps and can fail mid-episode.
 
 ``CountingEnv(crash_after=k, how="raise")`` raises ``RuntimeError`` at its k-th step; ``how="kill"`` makes the
-process running it SIGKILL itself there (only in a ``ParallelEnv`` worker), and only in copies seeded with an odd
-seed, i.e. copy 1 of an even base seed. ``make_counting_env`` is module-level so spawned workers can build it.
+process running it SIGKILL itself there and ``how="hang"`` makes it sleep for an hour (both only in a
+``ParallelEnv`` worker), and only in copies seeded with an odd seed, i.e. copy 1 of an even base seed. ``make_counting_env`` is module-level so spawned workers can build it.
 """
 from __future__ import annotations
 
 import os
 import signal
+import time
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -45,6 +46,8 @@ class CountingEnv(EnvBase):
         if self.crash_after is not None and self.t >= self.crash_after:
             if self.how == "kill" and self.seed % 2 == 1:
                 os.kill(os.getpid(), signal.SIGKILL)
+            elif self.how == "hang" and self.seed % 2 == 1:
+                time.sleep(3600)
             elif self.how == "raise":
                 raise RuntimeError(f"simulated env crash at step {self.t}")
         out = self._obs()

@@ -1,10 +1,13 @@
-"""Evaluation that fails mid-episode (an env raising, a ParallelEnv worker killed): a clear error, the training
-run's checkpoint of that step saved, and a resume that evaluates it first; the evaluator's progress output."""
+"""Evaluation that fails mid-episode (an env raising, a ParallelEnv worker killed or hung): a clear error, the
+training run's checkpoint of that step saved, and a resume that evaluates it first; the evaluator's progress
+output."""
 from __future__ import annotations
 
 import functools
 import json
 import sys
+import time
+from pathlib import Path
 
 import pytest
 import torch
@@ -29,8 +32,10 @@ def _zero_policy(model: nn.Module) -> TensorDictModule:
     return TensorDictModule(_Zeros(), in_keys=["agent_pos"], out_keys=["action"])
 
 
-def _evaluator(crash_after=None, how="raise", parallel=False, progress=False, episodes=2) -> Evaluator:
-    cfg = EvalConfig(episodes=episodes, n_envs=2, parallel=parallel, max_steps=6, save_video=False)
+def _evaluator(crash_after=None, how="raise", parallel=False, progress=False, episodes=2,
+               step_timeout_s=300.0) -> Evaluator:
+    cfg = EvalConfig(episodes=episodes, n_envs=2, parallel=parallel, max_steps=6, save_video=False,
+                     step_timeout_s=step_timeout_s)
     return Evaluator(functools.partial(make_counting_env, crash_after, how), cfg, policy_factory=_zero_policy,
                      progress=progress)
 
@@ -40,6 +45,14 @@ def _trainer(run_dir, evaluator, resume=False) -> Trainer:
     model = ToyModel()
     cfg = small_train_config(steps=20, eval_every=10, checkpoint_every=10, resume=resume)
     return Trainer(model, ToyLoss(model), make_batches(cfg.seed), cfg, run_dir, evaluate=evaluator, agent="toy")
+
+
+def _running(pid: int) -> bool:
+    """True while process ``pid`` exists and is not a zombie (Linux /proc)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
 
 
 def _eval_steps(run_dir) -> list[int]:
@@ -88,5 +101,32 @@ def test_a_killed_parallel_env_worker_is_one_line_and_the_run_resumes(tmp_path, 
     assert "was killed by SIGKILL" in line and "step_00000010 (step 10) is saved" in line, line
     assert line.endswith("python recipes/toy.py --run_dir x --resume"), line
     with _evaluator(parallel=True) as ev:
+        assert _trainer(run, ev, resume=True).fit()["step"] == 20
+    assert _eval_steps(run) == [10, 20]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)  # before the watchdog this test waited TorchRL's BATCHED_PIPE_TIMEOUT (10000 s)
+def test_a_hung_parallel_env_worker_is_one_line_within_the_step_timeout_and_the_run_resumes(
+        tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["recipes/toy.py", "--run_dir", "x"])
+    run = tmp_path / "r"
+    with _evaluator(crash_after=3, how="hang", parallel=True, step_timeout_s=3.0) as ev:
+        ev.env.reset()  # the workers start (a minute or two on a loaded machine) before the clock does
+        trainer = _trainer(run, ev)
+        start = time.monotonic()
+        with pytest.raises(SystemExit) as exit_info:
+            run_cli(lambda argv: trainer.fit())
+        assert time.monotonic() - start < 60  # 10 training steps, 3 s of waiting, a checkpoint, the clean-up
+    assert exit_info.value.code == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("error: evaluation at step 10 (wave 1 of 1) stopped: env worker 1 (pid "), line
+    assert "did not answer within 3 s and was killed (eval.step_timeout_s" in line, line
+    assert "step_00000010 (step 10) is saved" in line and "worker 0" not in line, line
+    assert line.endswith("python recipes/toy.py --run_dir x --resume"), line
+    pid = int(line.split("env worker 1 (pid ")[1].split(")")[0])
+    assert not _running(pid), f"the hung worker {pid} is still running"
+    assert torch.load(run / "checkpoints" / "step_00000010" / "state.pt", weights_only=True)["eval_pending"]
+    with _evaluator() as ev:  # serial: the resume is what is tested here, not a second start of workers
         assert _trainer(run, ev, resume=True).fit()["step"] == 20
     assert _eval_steps(run) == [10, 20]
