@@ -32,6 +32,7 @@ import torch
 from tensordict import TensorDict
 
 from agents.receding_horizon import RecedingHorizonPolicy
+from envs.env_layers import env_layers
 
 __all__ = ["DeployedPolicy", "load_policy"]
 
@@ -41,13 +42,10 @@ CAMERA_KEYS = ("depth", "intrinsics", "extrinsics")
 
 def _find_attr(env: Any, name: str) -> Any:
     """``name`` on ``env`` or on any env it wraps (``TransformedEnv.base_env`` chain); None when absent."""
-    inner = env
-    for _ in range(16):
-        if inner is None:
-            return None
-        if getattr(inner, name, None) is not None:
-            return getattr(inner, name)
-        inner = getattr(inner, "base_env", None)
+    for layer in env_layers(env):
+        value = getattr(layer, name, None)
+        if value is not None:
+            return value
     return None
 
 

@@ -9,13 +9,14 @@ remain the composable API for other tensordicts.
 
 from __future__ import annotations
 
-import torch
 from torchrl.envs import EnvBase
 from torchrl.envs.transforms import TransformedEnv
 
 from envs.cameras import as_camera_specs
+from envs.env_layers import env_layers
 from envs.maniskill_env import ManiSkillTaskEnv
-from envs.mujoco_task_env import RENDER_KEYS, MujocoSim, MujocoTaskEnv
+from envs.mujoco_task_env import MujocoSim, MujocoTaskEnv
+from envs.task_env import RENDER_KEYS, TaskEnv
 from envs.tasks import get_task
 from envs.transforms import FusedPointCloud
 
@@ -130,16 +131,12 @@ def get_sim(env: EnvBase):
     """The simulator handle (``.gym_env``, ``.data``, ``.episode_index``, ``.episode_seed``; MuJoCo's also
     ``.model``) of an env built by ``make_env`` (through any number of ``TransformedEnv`` layers): a ``MujocoSim``
     or an ``envs.maniskill_sim.ManiSkillSim``."""
-    inner = env
-    for _ in range(16):
-        if isinstance(inner, (MujocoTaskEnv, ManiSkillTaskEnv)):
-            return inner.sim
-        inner = getattr(inner, "base_env", None)
-        if inner is None:
-            break
+    for layer in env_layers(env):
+        if isinstance(layer, TaskEnv):
+            return layer.sim
     raise ValueError(
         f"{type(env).__name__} does not wrap a MujocoTaskEnv or ManiSkillTaskEnv (was it built by envs.make_env?)"
     )
 
 
-__all__ = ["ALL_OBSERVATIONS", "RENDER_KEYS", "get_sim", "make_env", "torch"]
+__all__ = ["ALL_OBSERVATIONS", "RENDER_KEYS", "get_sim", "make_env"]

@@ -1,40 +1,23 @@
-"""The TorchRL base env shared by every MuJoCo task: steps a simulator handle and renders RGB-D views.
+"""The TorchRL env of every MuJoCo task (Adroit, MetaWorld): steps a ``MujocoSim`` and renders RGB-D views.
 
-``MujocoTaskEnv`` is an ``EnvBase`` (batch size ``()``) that writes, per step (see docs/CONVENTIONS.md):
-``agent_pos`` ``[S]``, ``pixels`` ``[H, W, 3]`` / ``[V, H, W, 3]`` uint8, ``depth`` ``[H, W]`` / ``[V, H, W]``
-float32 metres (0 = invalid), ``intrinsics`` ``[3, 3]`` / ``[V, 3, 3]``, ``extrinsics`` ``[4, 4]`` / ``[V, 4, 4]``
-(camera-to-world, OpenCV), ``episode_progress`` ``[1]`` (steps taken / max_episode_steps), ``success`` bool
-``[1]``, ``reward`` ``[1]``, ``done``/``terminated``/``truncated``, and, when built with a ``FusedPointCloud``,
-``point_cloud`` ``[N, C]`` (computed in the step itself: the fast path ``make_env`` uses; values identical to the ``envs/transforms`` chain). Only the keys asked for are written.
+``MujocoTaskEnv`` is a :class:`envs.task_env.TaskEnv` (keys, specs and seeding are documented there and in
+docs/CONVENTIONS.md); this file adds what is MuJoCo's: named scene cameras or free cameras, posed and rendered by
+``envs.mujoco_renderer.MujocoRGBDRenderer`` (one-pass RGB-D), and ``point_cloud`` (when built with a
+``FusedPointCloud``: the fast path ``make_env`` uses; values identical to the ``envs/transforms`` chain).
 
 Suite specifics (how to reset, step, read proprioception and success) live in a ``MujocoSim`` subclass
 (``envs/adroit.py``, ``envs/metaworld.py``). Experts read privileged state through ``env.sim``
 (``.model``, ``.data``, ``.gym_env``, ``.episode_index``, ``.episode_seed``).
-
-Seeding: ``set_seed(s)`` seeds a generator that draws one ``episode_seed`` per reset; the simulator is reset with
-that seed, so the same ``s`` gives the same sequence of initial states. ``set_next_episode_seed(e)`` forces the
-next reset to use episode seed ``e`` (replay a recorded episode).
 """
 
 from __future__ import annotations
 
-import dataclasses
-
 import mujoco
 import numpy as np
-import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
 from envs.cameras import CameraSpec, default_free_pose, resolve_pose
 from envs.mujoco_renderer import MujocoRGBDRenderer
-from envs.tasks import TaskSpec
-from envs.transforms.fused import FusedPointCloud
-
-RENDER_KEYS = ("pixels", "depth", "intrinsics", "extrinsics")
-PROGRESS_KEY = "episode_progress"
-"""``[1]`` float32, steps taken / ``max_episode_steps`` (0 at reset): the agent's own clock."""
+from envs.task_env import TaskEnv, View
 
 
 class MujocoSim:
@@ -73,75 +56,17 @@ class MujocoSim:
         self.gym_env.close()
 
 
-class MujocoTaskEnv(EnvBase):
-    """TorchRL env over a ``MujocoSim`` with rendered RGB-D views.
-
-    Args:
-        task: the task's ``TaskSpec``.
-        sim: its simulator handle.
-        cameras: one ``CameraSpec`` per view (V = len(cameras)).
-        image_size: ``(H, W)``.
-        observations: which of ``agent_pos``, ``episode_progress``, ``pixels``, ``depth``, ``intrinsics``,
-            ``extrinsics`` to write
-            (rendering is skipped when none of the image keys is asked for).
-        seed: generator seed for episode seeds (``None`` = random).
-        max_episode_steps: truncation length (``None`` = the task's default).
-        device: where the output tensors live.
-        point_cloud: a ``FusedPointCloud`` to write ``point_cloud`` (then ``"point_cloud"`` may be asked for in
-            ``observations``; it is computed on ``device``, so ``fps_backend="auto"`` picks torch FPS on CUDA).
-    """
-
-    def __init__(
-        self,
-        task: TaskSpec,
-        sim: MujocoSim,
-        cameras: list[CameraSpec],
-        image_size: tuple[int, int] = (84, 84),
-        observations=("agent_pos",) + RENDER_KEYS,
-        seed: int | None = None,
-        max_episode_steps: int | None = None,
-        device="cpu",
-        point_cloud: FusedPointCloud | None = None,
-    ) -> None:
-        super().__init__(device=device, batch_size=torch.Size([]))
-        if len(image_size) != 2 or min(image_size) <= 0:
-            raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
-        valid = ("agent_pos", PROGRESS_KEY) + RENDER_KEYS + (("point_cloud",) if point_cloud is not None else ())
-        bad = [k for k in observations if k not in valid]
-        if bad:
-            raise ValueError(f"unknown observation keys {bad}; the base env writes {list(valid)}")
-        self.task = task
-        self.instruction = task.instruction
-        self.sim = sim
-        self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.obs_keys = tuple(observations)
-        self.max_episode_steps = int(max_episode_steps or task.max_episode_steps)
-        if self.max_episode_steps <= 0:
-            raise ValueError(f"max_episode_steps must be positive, got {max_episode_steps}")
-        self.point_cloud = point_cloud if "point_cloud" in self.obs_keys else None
-        self._renders = any(k in RENDER_KEYS for k in self.obs_keys) or self.point_cloud is not None
-        self._cpu = self.device is None or self.device == torch.device("cpu")
-        self.renderer = MujocoRGBDRenderer(sim.model, *self.image_size) if self._renders else None
-        self._cam_ids = [self._camera_id(spec) for spec in cameras]
-        self._cameras = list(cameras)
-        self._pending_cameras: list[CameraSpec] | None = None
-        self._step_count = 0
-        self._next_episode_seed: int | None = None
-        self._make_specs()
-        self._set_seed(seed)
-        if self._renders:  # fail now, not at the first reset, for a camera that can't be honoured
-            mujoco.mj_forward(sim.model, sim.data)  # camera poses of the initial state
-            self._view_poses()
+class MujocoTaskEnv(TaskEnv):
+    """``TaskEnv`` over a ``MujocoSim`` (arguments: see ``TaskEnv``); ``CameraSpec.name`` names a scene camera,
+    ``None`` is a free camera (its ``pose``, or a default pose looking at the workspace)."""
 
     # ------------------------------------------------------------------ cameras
-    @property
-    def num_views(self) -> int:
-        return len(self._cameras)
-
-    @property
-    def cameras(self) -> list[CameraSpec]:
-        """The camera specs in use (shift changes appear here after the next reset)."""
-        return [dataclasses.replace(c) for c in self._cameras]
+    def _open_cameras(self) -> None:
+        self.renderer = MujocoRGBDRenderer(self.sim.model, *self.image_size) if self._renders else None
+        self._cam_ids = [self._camera_id(spec) for spec in self._cameras]
+        if self._renders:  # fail now, not at the first reset, for a camera that can't be honoured
+            mujoco.mj_forward(self.sim.model, self.sim.data)  # camera poses of the initial state
+            self._view_poses()
 
     def _camera_id(self, spec: CameraSpec) -> int | None:
         if spec.name is None:
@@ -172,158 +97,16 @@ class MujocoTaskEnv(EnvBase):
         center = self.task.workspace_center
         return [resolve_pose(s, self._base_pose(s, i), center) for s, i in zip(cameras, self._cam_ids)]
 
-    def set_camera_shift(
-        self,
-        azimuth_deg: float | None = None,
-        elevation_deg: float | None = None,
-        distance_scale: float | None = None,
-        camera_index: int = 0,
-        orbit_center=None,
-    ) -> CameraSpec:
-        """Move view ``camera_index`` on its orbit (absolute values, not increments), from the next reset on.
-
-        ``None`` keeps a value as it is. Raises ``ValueError`` now for a shift that can't be honoured and
-        ``IndexError`` for a camera index out of range. Returns the new ``CameraSpec``.
-        """
-        cameras = self._pending_cameras or self._cameras
-        if not 0 <= camera_index < len(cameras):
-            raise IndexError(f"camera_index {camera_index} out of range for {len(cameras)} camera(s)")
-        changes = {
-            k: v
-            for k, v in dict(
-                azimuth_deg=azimuth_deg,
-                elevation_deg=elevation_deg,
-                distance_scale=distance_scale,
-                orbit_center=orbit_center,
-            ).items()
-            if v is not None
-        }
-        new = list(cameras)
-        new[camera_index] = dataclasses.replace(cameras[camera_index], **changes)  # validates in __post_init__
+    def _check_shift(self, cameras: list[CameraSpec], index: int) -> None:
         if self._renders:
-            self._view_poses(new)  # raises ValueError for an impossible pose (checked in the current state)
-        self._pending_cameras = new
-        return new[camera_index]
+            self._view_poses(cameras)  # raises ValueError for an impossible pose (checked in the current state)
 
-    # ------------------------------------------------------------------ specs
-    def _stack(self, shape: tuple[int, ...]) -> tuple[int, ...]:
-        return shape if self.num_views == 1 else (self.num_views, *shape)
-
-    def _make_specs(self) -> None:
-        h, w = self.image_size
-        task = self.task
-        obs = {"success": Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)}
-        if "agent_pos" in self.obs_keys:
-            obs["agent_pos"] = Unbounded(shape=(task.agent_pos_dim,), dtype=torch.float32, device=self.device)
-        if PROGRESS_KEY in self.obs_keys:
-            obs[PROGRESS_KEY] = Bounded(0.0, 1.0, shape=(1,), dtype=torch.float32, device=self.device)
-        if "pixels" in self.obs_keys:
-            obs["pixels"] = Bounded(0, 255, shape=self._stack((h, w, 3)), dtype=torch.uint8, device=self.device)
-        if "depth" in self.obs_keys:
-            obs["depth"] = Bounded(0.0, 1e4, shape=self._stack((h, w)), dtype=torch.float32, device=self.device)
-        if "intrinsics" in self.obs_keys:
-            obs["intrinsics"] = Unbounded(shape=self._stack((3, 3)), dtype=torch.float32, device=self.device)
-        if "extrinsics" in self.obs_keys:
-            obs["extrinsics"] = Unbounded(shape=self._stack((4, 4)), dtype=torch.float32, device=self.device)
-        if self.point_cloud is not None:
-            obs["point_cloud"] = Unbounded(
-                shape=(self.point_cloud.num_points, self.point_cloud.channels), dtype=torch.float32, device=self.device
-            )
-        self.observation_spec = Composite(obs, shape=())
-        self.action_spec = Bounded(-1.0, 1.0, shape=(task.action_dim,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        done = Categorical(2, shape=(1,), dtype=torch.bool, device=self.device)
-        self.done_spec = Composite(done=done, terminated=done.clone(), truncated=done.clone(), shape=())
-
-    # ------------------------------------------------------------------ observations
-    def _observation(self, success: bool) -> dict[str, torch.Tensor]:
-        out = {"success": torch.tensor([success], dtype=torch.bool)}
-        if "agent_pos" in self.obs_keys:
-            out["agent_pos"] = torch.from_numpy(np.asarray(self.sim.agent_pos(), dtype=np.float32))
-        if PROGRESS_KEY in self.obs_keys:
-            out[PROGRESS_KEY] = torch.tensor([self._step_count / self.max_episode_steps], dtype=torch.float32)
-        if not self._renders:
-            return out
-        rgbs, depths, ks, poses = [], [], [], []
-        data = self.sim.data
+    # ------------------------------------------------------------------ rendering
+    def _render_views(self) -> list[View]:
+        views = []
         for spec, cam_id, pose in zip(self._cameras, self._cam_ids, self._view_poses()):
             fovy = self._fovy(spec, cam_id)
-            self.renderer.update_scene(data, cam_id, pose, fovy)
+            self.renderer.update_scene(self.sim.data, cam_id, pose, fovy)
             rgb, depth = self.renderer.render_current()
-            rgbs.append(rgb)
-            depths.append(depth)
-            ks.append(self.renderer.intrinsics(fovy))
-            poses.append(pose)
-
-        def stack(arrays):
-            t = torch.from_numpy(arrays[0] if len(arrays) == 1 else np.stack(arrays))
-            return t if self._cpu else t.to(self.device)  # on device here so the point cloud is built there
-
-        views = {
-            "pixels": stack(rgbs),
-            "depth": stack(depths),
-            "intrinsics": stack(ks),
-            "extrinsics": stack([np.asarray(p, dtype=np.float32) for p in poses]),
-        }
-        if self.point_cloud is not None:
-            out["point_cloud"] = self.point_cloud(
-                views["depth"], views["intrinsics"], views["extrinsics"], views["pixels"] if self.point_cloud.rgb else None
-            )
-        for key in RENDER_KEYS:
-            if key in self.obs_keys:
-                out[key] = views[key]
-        return out
-
-    def _to_td(self, entries: dict[str, torch.Tensor]) -> TensorDict:
-        td = TensorDict(entries, batch_size=())
-        return td if self._cpu else td.to(self.device)
-
-    # ------------------------------------------------------------------ EnvBase API
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        if self._pending_cameras is not None:
-            self._cameras, self._pending_cameras = self._pending_cameras, None
-        if self._next_episode_seed is not None:
-            episode_seed, self._next_episode_seed = self._next_episode_seed, None
-        else:
-            episode_seed = int(self._rng.integers(0, 2**31 - 1))
-        self.sim.reset(episode_seed)
-        self.sim.episode_seed = episode_seed
-        self.sim.episode_index += 1
-        self._step_count = 0
-        obs = self._observation(success=False)
-        false = torch.zeros(1, dtype=torch.bool)
-        obs.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return self._to_td(obs)
-
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach()
-        action = action.numpy() if action.device.type == "cpu" else action.cpu().numpy()
-        action = action.astype(np.float64)  # numpy cast: cheaper than torch's .to(float64) for a small vector
-        reward, success, terminated = self.sim.step(np.clip(action, -1.0, 1.0))
-        self._step_count += 1
-        truncated = self._step_count >= self.max_episode_steps
-        obs = self._observation(success=bool(success))
-        obs.update(
-            reward=torch.tensor([reward], dtype=torch.float32),
-            done=torch.tensor([bool(terminated) or truncated]),
-            terminated=torch.tensor([bool(terminated)]),
-            truncated=torch.tensor([truncated]),
-        )
-        return self._to_td(obs)
-
-    def _set_seed(self, seed: int | None) -> int | None:
-        self._rng = np.random.default_rng(seed)
-        self._next_episode_seed = None
-        return seed
-
-    def set_next_episode_seed(self, episode_seed: int) -> None:
-        """Make the next reset start from ``episode_seed`` (e.g. to replay a recorded episode)."""
-        self._next_episode_seed = int(episode_seed)
-
-    def close(self, *, raise_if_closed: bool = True) -> None:
-        if getattr(self, "renderer", None) is not None:
-            self.renderer.close()
-            self.renderer = None
-        if getattr(self, "sim", None) is not None:
-            self.sim.close()
-        super().close(raise_if_closed=raise_if_closed)
+            views.append((rgb, depth, self.renderer.intrinsics(fovy), np.asarray(pose, dtype=np.float32)))
+        return views

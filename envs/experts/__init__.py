@@ -31,10 +31,8 @@ __all__ = [
     "registered_experts",
 ]
 
-# Modules that register built-in experts. Adroit is optional only while it is being written: a missing module is
-# skipped, any other import error (a bug inside it, a missing dependency of it) propagates.
+# Modules that register the built-in experts (imported on the first ``make_expert``/``registered_experts`` call).
 _BUILTIN_EXPERT_MODULES = ("envs.experts.metaworld", "envs.experts.adroit", "envs.experts.maniskill")
-_OPTIONAL_WHILE_MISSING = {"envs.experts.adroit"}
 _loaded = False
 
 
@@ -43,10 +41,5 @@ def _load_builtin_experts() -> None:
     if _loaded:
         return
     for name in _BUILTIN_EXPERT_MODULES:
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if name in _OPTIONAL_WHILE_MISSING and err.name == name:
-                continue
-            raise
+        importlib.import_module(name)
     _loaded = True

@@ -106,33 +106,16 @@ def _load_builtin_experts() -> None:
 
 
 def get_sim(env: Any) -> Any:
-    """The privileged simulator handle of a TorchRL env (looks through ``TransformedEnv.base_env``).
+    """The privileged simulator handle of a TorchRL env (``envs.get_sim``: looks through ``TransformedEnv``).
 
     Accepts a handle itself (anything with ``episode_index`` and ``data``) and returns it unchanged.
     """
     if hasattr(env, "episode_index") and hasattr(env, "data"):
         return env
-    try:
-        envs_pkg = importlib.import_module("envs")
-    except ModuleNotFoundError as err:  # pragma: no cover - only without the envs package
-        if err.name != "envs":
-            raise
-        envs_pkg = None
-    if envs_pkg is not None and hasattr(envs_pkg, "get_sim"):
-        return envs_pkg.get_sim(env)
-    seen = env
-    for _ in range(8):
-        sim = getattr(seen, "sim", None)
-        if sim is not None:
-            return sim
-        nxt = getattr(seen, "base_env", None)
-        if nxt is None or nxt is seen:
-            break
-        seen = nxt
-    raise ValueError(
-        f"{type(env).__name__} exposes no simulator handle: experts need an rl4d env (envs.make_env) whose base "
-        "env has a `.sim` with .model, .data, .gym_env, .episode_index and .episode_seed"
-    )
+    # imported here: importing the experts must not import the simulators
+    from envs.factory import get_sim as env_sim
+
+    return env_sim(env)
 
 
 def episode_controller_seed(sim: Any) -> int:
