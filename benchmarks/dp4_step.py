@@ -16,11 +16,8 @@ from __future__ import annotations
 
 import argparse
 import ast
-import os
 import statistics
 import time
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from tensordict import TensorDict

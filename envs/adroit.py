@@ -11,15 +11,11 @@ Note: gymnasium-robotics 1.4.2's dense reward for door/hammer/relocate rewards m
 
 from __future__ import annotations
 
-import os
+import gymnasium as gym
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.mujoco_task_env import MujocoSim  # noqa: E402
-from envs.tasks import TaskSpec  # noqa: E402
+from envs.mujoco_task_env import MujocoSim
+from envs.tasks import TaskSpec
 
 
 def _register() -> None:

@@ -13,15 +13,11 @@ own limit of 500 is raised if a longer episode is asked for). Info values are Py
 
 from __future__ import annotations
 
-import os
+import gymnasium as gym
+import numpy as np
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.mujoco_task_env import MujocoSim  # noqa: E402
-from envs.tasks import TaskSpec  # noqa: E402
+from envs.mujoco_task_env import MujocoSim
+from envs.tasks import TaskSpec
 
 
 class MetaWorldSim(MujocoSim):

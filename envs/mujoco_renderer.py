@@ -17,15 +17,12 @@ from __future__ import annotations
 
 import atexit
 import math
-import os
 import weakref
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from envs.camera_geometry import intrinsics_from_fovy, mujoco_camera_to_world  # noqa: E402
+from envs.camera_geometry import intrinsics_from_fovy, mujoco_camera_to_world
 
 _OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 _exit_hook_registered = False

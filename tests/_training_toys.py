@@ -7,13 +7,10 @@ used by the kill -9 / resume subprocess test::
 from __future__ import annotations
 
 import dataclasses
-import os
 import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 from tensordict import TensorDict

@@ -1,24 +1,20 @@
 """Rendered depth + matrices are metrically exact: back-projection hits analytic surfaces and mj_ray, projection
 lands on the right pixels (segmentation), transparent geoms get depth."""
 
-import os
+import mujoco
+import numpy as np
+import pytest
+import torch
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-from envs import get_sim, make_env  # noqa: E402
-from envs.camera_geometry import (  # noqa: E402
+from envs import get_sim, make_env
+from envs.camera_geometry import (
     backproject_depth,
     intrinsics_from_fovy,
     invert_pose,
     look_at,
     project_points,
 )
-from envs.mujoco_renderer import MujocoRGBDRenderer  # noqa: E402
+from envs.mujoco_renderer import MujocoRGBDRenderer
 
 torch.set_num_threads(1)
 HW = (64, 80)

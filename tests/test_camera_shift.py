@@ -1,15 +1,11 @@
 """Orbiting a camera moves the image and the extrinsics exactly, and leaves world-frame points of static things put."""
 
-import os
+import numpy as np
+import pytest
+import torch
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-import torch  # noqa: E402
-
-from envs import CameraSpec, make_env  # noqa: E402
-from envs.camera_geometry import backproject_depth  # noqa: E402
+from envs import CameraSpec, make_env
+from envs.camera_geometry import backproject_depth
 
 torch.set_num_threads(1)
 

@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import functools
 import json
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
@@ -107,11 +104,10 @@ TINY = [
 
 
 @pytest.mark.slow
-def test_load_policy_and_serve_a_trained_run(tmp_path, monkeypatch, capsys):
+def test_load_policy_and_serve_a_trained_run(tmp_path, capsys, rl4d_cache):
     from agents import load_policy  # the package-level export
     from recipes import dp3_metaworld, serve_policy
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "dp3"
     dp3_metaworld.main(["--run_dir", str(run), *TINY])
     deployed = load_policy(run)

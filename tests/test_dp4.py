@@ -3,10 +3,6 @@ inference without the world model, and an end-to-end smoke run of the Adroit rec
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 from pathlib import Path
 
 import pytest
@@ -221,11 +217,10 @@ def test_point_cloud_without_rgb_is_refused():
 
 
 @pytest.mark.slow
-def test_recipe_end_to_end_smoke(tmp_path, monkeypatch):
+def test_recipe_end_to_end_smoke(tmp_path, rl4d_cache):
     """2 demos, 6 train steps (dynamics from step 3), 1 eval episode, tiny images; writes the preview PNG."""
     from recipes import dp4_adroit
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run_dir = tmp_path / "run"
     summary = dp4_adroit.main([
         "--task", "hammer", "--run_dir", str(run_dir),

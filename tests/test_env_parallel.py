@@ -1,17 +1,14 @@
 """make_env works inside torchrl's ParallelEnv (spawned workers: the factory is a picklable partial) and a Collector."""
 
 import functools
-import os
 import pickle
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import pytest
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs import ParallelEnv
 
-import pytest  # noqa: E402
-import torch  # noqa: E402
-from torchrl.collectors import Collector  # noqa: E402
-from torchrl.envs import ParallelEnv  # noqa: E402
-
-from envs import make_env  # noqa: E402
+from envs import make_env
 
 torch.set_num_threads(1)
 

@@ -7,8 +7,6 @@ import os
 import sys
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -32,7 +30,6 @@ def _policy(scale: float):
     torch.nn.init.constant_(lin.weight, scale)
     torch.nn.init.zeros_(lin.bias)
     return TensorDictModule(lin, in_keys=["agent_pos"], out_keys=["action"])
-
 
 
 def test_evaluator_success_rates_video_and_json(tmp_path):

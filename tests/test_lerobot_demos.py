@@ -3,9 +3,6 @@ LeRobot folder trains a recipe (``--data.source lerobot:PATH``), and bad folders
 from __future__ import annotations
 
 import json
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
@@ -146,10 +143,9 @@ def test_bad_folders_are_one_clear_error(tmp_path, demos):
 
 
 @pytest.mark.slow
-def test_a_lerobot_folder_trains_the_dp3_recipe(demos, tmp_path, monkeypatch):
+def test_a_lerobot_folder_trains_the_dp3_recipe(demos, tmp_path, rl4d_cache):
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     path = export_lerobot(demos, tmp_path / "ds")
     result = dp3_metaworld.main([
         "--run_dir", str(tmp_path / "run"), "--data.source", f"lerobot:{path}", "--data.num_points", "64",

@@ -18,8 +18,7 @@ def _tiny_args(run_dir, task):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("recipe", ["dp3_metaworld", "dp_metaworld"])
-def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, monkeypatch):
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
+def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, rl4d_cache):
     module = __import__(f"recipes.{recipe}", fromlist=["main"])
     run_dir = tmp_path / "run"
     summary = module.main(_tiny_args(run_dir, "reach-v3"))
@@ -36,10 +35,9 @@ def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, monkeypatc
 
 
 @pytest.mark.slow
-def test_dp3_resume_continues_a_finished_run_without_retraining(tmp_path, monkeypatch):
+def test_dp3_resume_continues_a_finished_run_without_retraining(tmp_path, rl4d_cache):
     from recipes import dp3_adroit
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run_dir = tmp_path / "run"
     args = _tiny_args(run_dir, "relocate")
     first = dp3_adroit.main(args)

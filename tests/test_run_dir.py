@@ -115,10 +115,9 @@ def _files(run_dir):
     return {p.name: p.read_bytes() for p in run_dir.iterdir() if p.is_file() and p.name != LOCK_FILE}
 
 
-def test_a_refused_resume_leaves_config_metrics_and_wandb_untouched(tmp_path, monkeypatch):
+def test_a_refused_resume_leaves_config_metrics_and_wandb_untouched(tmp_path, rl4d_cache):
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run_dir = tmp_path / "run"
     before = _fake_dp3_run(run_dir, _tiny(run_dir))
     with pytest.raises(CheckpointMismatchError, match=r"train\.lr: 0\.0001 in checkpoint, 0\.0003 now"):
@@ -126,13 +125,12 @@ def test_a_refused_resume_leaves_config_metrics_and_wandb_untouched(tmp_path, mo
     assert _files(run_dir) == before
     assert json.loads((run_dir / "config.json").read_text())["train"]["lr"] == 1e-4
     assert not (run_dir / "wandb").exists() and not (run_dir / "wandb_id.txt").exists()
-    assert not (tmp_path / "cache").exists()  # refused before any demo was collected
+    assert not rl4d_cache.exists()  # refused before any demo was collected
 
 
-def test_resuming_another_agents_run_dir_is_refused_before_anything_is_written(tmp_path, monkeypatch):
+def test_resuming_another_agents_run_dir_is_refused_before_anything_is_written(tmp_path, rl4d_cache):
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run_dir = tmp_path / "dp4run"
     before = _fake_dp3_run(run_dir, _tiny(run_dir), agent="dp4")
     with pytest.raises(CheckpointMismatchError, match="agent 'dp4'.*this run is agent 'dp3'"):
@@ -149,10 +147,9 @@ def _cli_error(main, argv, capsys) -> str:
     return err[0]
 
 
-def test_recipe_user_errors_are_one_line_exit_2_and_leave_nothing(tmp_path, monkeypatch, capsys):
+def test_recipe_user_errors_are_one_line_exit_2_and_leave_nothing(tmp_path, capsys, rl4d_cache):
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run_dir = tmp_path / "run"
     bad_task = ["--task", "hammr", "--run_dir", str(run_dir)]
     assert "unknown task 'metaworld/hammr'" in _cli_error(dp3_metaworld.main, bad_task, capsys)

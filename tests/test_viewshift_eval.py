@@ -2,9 +2,6 @@
 end-to-end run of ``recipes/viewshift_eval.py`` on tiny trained runs (slow)."""
 
 import json
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
 import torch
@@ -89,10 +86,9 @@ DIFFUVIEW_TINY = [
 
 
 @pytest.mark.slow
-def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, monkeypatch, capsys):
+def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, capsys, rl4d_cache):
     from recipes import diffuview_metaworld, viewshift_eval
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "diffuview"
     diffuview_metaworld.main(["--run_dir", str(run), *TINY, *DIFFUVIEW_TINY])
     assert "FROM SCRATCH" in capsys.readouterr().out  # no --model.pretrained: said clearly
@@ -112,12 +108,11 @@ def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, monkeypatch, capsys):
 
 
 @pytest.mark.slow
-def test_restore_rebuilds_the_trained_dp3_policy(tmp_path, monkeypatch):
+def test_restore_rebuilds_the_trained_dp3_policy(tmp_path, rl4d_cache):
     from agents.restore import restore_policy
     from agents.training.checkpoint import load_weights
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     run = tmp_path / "dp3"
     dp3_metaworld.main(["--run_dir", str(run), *TINY])
     config = json.loads((run / "config.json").read_text())

@@ -2,10 +2,6 @@
 trains a recipe (``--data.source zarr:PATH``), and bad files are one clear error naming the key."""
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import numpy as np
 import pytest
 import torch
@@ -82,12 +78,11 @@ def test_bad_buffers_are_one_clear_error_naming_the_key(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_dp3_zarr_trains_the_dp3_recipe(demos, tmp_path, monkeypatch, capsys):
+def test_a_dp3_zarr_trains_the_dp3_recipe(demos, tmp_path, capsys, rl4d_cache):
     """The recipe trains on an exported buffer with DP3's key names; a file that does not fit is one exit-2 line."""
     from agents.training.user_errors import run_cli
     from recipes import dp3_metaworld
 
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path / "cache"))
     path = export_zarr(demos, tmp_path / "dp3.zarr")
     tiny = ["--task", "reach-v3", "--data.image_size", "24", "24", "--train.steps", "2", "--train.warmup_steps", "1",
             "--train.batch_size", "4", "--train.eval_every", "0", "--train.checkpoint_every", "2",
