@@ -7,10 +7,10 @@ import pytest
 import torch
 from torchrl.collectors import Collector
 
+from envs import make_env
 from envs.experts import make_expert
 from envs.experts.adroit import pen_expert_factory
 from envs.experts.base import ExpertPolicy, get_sim
-from envs import make_env
 
 torch.set_num_threads(1)
 
@@ -26,15 +26,6 @@ def _episodes(task: str, seed: int, episodes: int, policy_fn=make_expert) -> lis
     collector.shutdown()
     env.close()
     return out
-
-
-def test_relocate_expert_succeeds_and_is_deterministic():
-    first = _episodes("adroit/relocate", seed=7, episodes=2)
-    assert [bool(b["next", "success"][-1]) for b in first] == [True, True]
-    again = _episodes("adroit/relocate", seed=7, episodes=1)
-    torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
-    assert first[0]["action"].abs().max() <= 1.0
-    assert first[0]["expert", "q_des"].shape == (200, 30)
 
 
 def _pen_small(task, env):
@@ -140,21 +131,14 @@ def test_agent_pos_holds_robot_joints_only(task):
     env.close()
 
 
-def test_hammer_expert_succeeds_and_is_deterministic():
-    """Two fixed seeds (one low board, z~0.10 at seed 1004, which needs the raised aim) drive the nail home."""
-    first = _episodes("adroit/hammer", seed=7, episodes=2)
+# Hammer: one of the two seeds has a low board (z~0.10 at seed 1004), which needs the raised aim. Door: opened past
+# 1.35 rad at the last step. q_des: the expert's desired joint configuration (the arm + hand joints of each task).
+@pytest.mark.parametrize(("task", "q_des_dim"), [("adroit/relocate", 30), ("adroit/hammer", 26), ("adroit/door", 28)])
+def test_expert_succeeds_and_is_deterministic(task, q_des_dim):
+    """Two fixed seeds succeed at the last step; the same seed gives the same actions, inside [-1, 1]."""
+    first = _episodes(task, seed=7, episodes=2)
     assert [bool(b["next", "success"][-1]) for b in first] == [True, True]
-    again = _episodes("adroit/hammer", seed=7, episodes=1)
+    again = _episodes(task, seed=7, episodes=1)
     torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
     assert first[0]["action"].abs().max() <= 1.0
-    assert first[0]["expert", "q_des"].shape == (200, 26)
-
-
-def test_door_expert_succeeds_and_is_deterministic():
-    """Two fixed seeds open the door past 1.35 rad at the last step; the same seed gives the same actions."""
-    first = _episodes("adroit/door", seed=7, episodes=2)
-    assert [bool(b["next", "success"][-1]) for b in first] == [True, True]
-    again = _episodes("adroit/door", seed=7, episodes=1)
-    torch.testing.assert_close(again[0]["action"], first[0]["action"], rtol=0, atol=0)
-    assert first[0]["action"].abs().max() <= 1.0
-    assert first[0]["expert", "q_des"].shape == (200, 28)
+    assert first[0]["expert", "q_des"].shape == (200, q_des_dim)
