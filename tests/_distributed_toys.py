@@ -1,4 +1,4 @@
-"""torchrun entry points for tests/test_distributed.py (and benchmarks/ddp_speed.py).
+"""torchrun entry points for tests/test_distributed.py.
 
 Training: a deterministic toy regression (no dropout, no loss noise, so one process and W ranks can be compared
 number for number) through the real ``Trainer``::

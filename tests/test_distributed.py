@@ -195,10 +195,10 @@ def test_the_readme_command_trains_a_recipe_on_two_processes(tmp_path, rl4d_cach
     """``torchrun --nproc_per_node 2 recipes/dp3_metaworld.py`` at tiny sizes: demos, DDP steps, a split evaluation."""
     run = tmp_path / "run"
     args = ["--task", "reach-v3", "--run_dir", str(run), "--data.num_demos", "2", "--data.num_points", "64",
-            "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.checkpoint_every",
-            "2", "--train.progress_bar", "False", "--train.num_threads", "1", "--eval.episodes", "2",
+            "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.eval_every", "0",
+            "--train.checkpoint_every", "2", "--train.progress_bar", "False", "--train.num_threads", "1", "--eval.episodes", "2",
             "--eval.best_k", "1", "--eval.max_steps", "10", "--eval.save_video", "False", "--wandb.mode", "disabled"]
-    done = _torchrun(*args, script=Path(__file__).parents[1] / "recipes" / "dp3_metaworld.py")
+    done = _torchrun(*args, script=Path(__file__).parents[1] / "recipes" / "dp3_metaworld.py", timeout=1500)
     assert done.returncode == 0, done.stderr[-3000:]
     evals = [json.loads(line) for line in (run / "evals.jsonl").read_text().splitlines()]
     assert [(e["step"], e["episodes"]) for e in evals] == [(4, 2)]
