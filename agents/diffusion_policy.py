@@ -102,8 +102,8 @@ class DiffusionPolicy(nn.Module):
         return self.action_normalizer.unnormalize(self.action_key, action)
 
     # --- encoding and sampling -----------------------------------------------------------------------------------
-    def encode(self, obs: TensorDictBase | Mapping) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``{key: [B, To, ...]}`` (or a td with ``("obs", key)``) -> (condition, per-point features or None)."""
+    def encode(self, obs: TensorDictBase | Mapping) -> torch.Tensor:
+        """``{key: [B, To, ...]}`` (or a td with ``("obs", key)``) -> condition ``[B, D]``."""
         if isinstance(obs, TensorDictBase) and "obs" in obs.keys():
             obs = obs.get("obs")
         return self.obs_encoder.encode({k: obs[k] for k in self.obs_encoder.obs_keys})
@@ -133,7 +133,7 @@ class DiffusionPolicy(nn.Module):
         The condition is computed once per chunk and reused at every denoising step. Deterministic given
         ``generator`` (initial noise; DDIM with eta 0 adds none afterwards).
         """
-        condition, _ = self.encode(obs)
+        condition = self.encode(obs)
         return self.unnormalize_action(self.sample(condition, generator))
 
     def executed_slice(self) -> slice:

@@ -19,7 +19,7 @@ ObservationEncoder``: that one encodes each observation key separately and conca
 DiffuView must see pixels, depth and both camera matrices *together* (the UNet conditions on RGB-D + Plücker rays)
 and must inject the instruction before the tokens exist (FiLM inside the Q-Former). It keeps the interface that
 ``DiffusionPolicy``, ``DiffusionLoss``, ``RecedingHorizonPolicy`` and ``run_imitation`` rely on: ``obs_keys``,
-``n_obs_steps``, ``normalizer`` (with ``fit``), ``out_dim`` and ``encode(obs) -> (condition [B, out_dim], None)``.
+``n_obs_steps``, ``normalizer`` (with ``fit``), ``out_dim`` and ``encode(obs) -> condition [B, out_dim]``.
 
 Loss: ``CompositeLoss(DiffusionLoss(policy), [AuxiliaryLoss(MoEBalanceLoss(net), moe_balance_weight)])`` -> the
 trainer sums ``loss_diffusion`` and ``loss_moe_balance`` (Switch-style balance, 1 = balanced, read from the noise
@@ -216,7 +216,7 @@ def instruction_embedding(instruction: str, kind: str = "minilm") -> torch.Tenso
 
 
 class DiffuViewConditionEncoder(nn.Module):
-    """``encode({pixels, depth, intrinsics, extrinsics[, agent_pos]: [B, To, ...]}) -> ([B, out_dim], None)``.
+    """``encode({pixels, depth, intrinsics, extrinsics[, agent_pos]: [B, To, ...]}) -> [B, out_dim]``.
 
     ``tokens(obs) -> [B, To, K (+1 with state), D]``; the condition is the flattened tokens followed by the stored
     instruction embedding (``FlatConditionMoENet`` splits it back). ``pixels`` uint8 ``[B, To, H, W, 3]`` of one
@@ -265,13 +265,13 @@ class DiffuViewConditionEncoder(nn.Module):
             tokens = torch.cat([tokens, self.state_proj(state).unsqueeze(2)], dim=2)
         return tokens
 
-    def encode(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, None]:
+    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         tokens = self.tokens(obs)
         lang = self.instruction_emb.to(tokens.dtype).unsqueeze(0).expand(tokens.shape[0], -1)
-        return torch.cat([tokens.flatten(1), lang], dim=1), None
+        return torch.cat([tokens.flatten(1), lang], dim=1)
 
     def forward(self, obs: TensorDictBase | Mapping) -> torch.Tensor:
-        return self.encode(obs)[0]
+        return self.encode(obs)
 
 
 class MoEBalanceLoss(nn.Module):

@@ -64,12 +64,15 @@ class DP3Config:
     clip_sample: bool = True
     fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
     sparse_point_backward: bool = True    # same gradients, back-prop only through max-pool winners (point_cloud)
-    point_features_key: str | None = None  # e.g. "point_features" to expose per-point features (DP4)
+    point_features_key: str | None = None  # retired, must stay None: kept so saved run configs still load
     clock_key: str | None = None          # e.g. "episode_progress": also condition on the episode clock
 
     def __post_init__(self):
         self.down_dims = tuple(self.down_dims)
         check_unet_diffusion_config(self)
+        if self.point_features_key is not None:
+            raise ValueError("point_features_key is retired: per-point features are no longer written into the "
+                             "batch (DP4's world model computes its own); leave it None")
 
     @classmethod
     def paper(cls, **overrides) -> DP3Config:
@@ -141,7 +144,6 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
             **state_encoders(cfg, state_shape[-1]),
         },
         shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
-        point_features_key=cfg.point_features_key, point_features_from=cfg.point_cloud_key,
     )
     policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     return policy, DiffusionLoss(policy)

@@ -66,8 +66,6 @@ class DP4Config(DP3Config):
         super().__post_init__()
         if self.world_model not in WORLD_MODELS:
             raise ValueError(f"world_model must be one of {WORLD_MODELS}, got {self.world_model!r}")
-        if self.point_features_key is not None:
-            raise ValueError("DP4 writes its own per-point features under ('dp4', ...): leave point_features_key None")
         for name in ("voxel_resolution", "voxel_width", "voxel_feature_dim", "voxel_out_dim", "regressor_hidden_dim",
                      "regressor_layers", "deformation_hidden_dim", "deformation_layers"):
             if getattr(self, name) < (2 if name == "voxel_resolution" else 1):

@@ -101,12 +101,12 @@ class DP4ObservationEncoder(ObservationEncoder):
         """The local encoder as a raw cloud -> per-point features module (for the world model)."""
         return PointFeatures(self, self.point_cloud_key)
 
-    def encode(self, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, None]:
-        """``{key: [B, To, ...]}`` (raw) -> (condition ``[B, out_dim]``, None)."""
-        local_and_state, _ = super().encode(obs)
+    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """``{key: [B, To, ...]}`` (raw) -> condition ``[B, out_dim]``."""
+        local_and_state = super().encode(obs)
         cloud = obs[self.point_cloud_key]
         glob = self.global_encoder.pooled(cloud if self.global_all_frames else cloud[:, -1])
-        return torch.cat((local_and_state, glob.reshape(cloud.shape[0], -1)), dim=-1), None
+        return torch.cat((local_and_state, glob.reshape(cloud.shape[0], -1)), dim=-1)
 
 
 __all__ = ["DP4ObservationEncoder", "GlobalVoxelEncoder", "PointFeatures"]

@@ -4,8 +4,6 @@ loss, frozen pretrained backbone; end-to-end smoke of the pretraining and MetaWo
 import json
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import pytest
 import torch
 from tensordict import TensorDict
@@ -103,7 +101,7 @@ def test_film_makes_the_condition_depend_on_the_instruction():
     q1, _ = build(tiny_cfg(use_film=False), instruction="press the button")
     q2, _ = build(tiny_cfg(use_film=False), instruction="open the drawer")
     torch.testing.assert_close(q1.obs_encoder.tokens(obs), q2.obs_encoder.tokens(obs))
-    assert not torch.equal(q1.encode(obs)[0], q2.encode(obs)[0])
+    assert not torch.equal(q1.encode(obs), q2.encode(obs))
 
 
 def test_instruction_embedding_is_a_saved_buffer():
@@ -113,7 +111,7 @@ def test_instruction_embedding_is_a_saved_buffer():
     fresh, _ = build(instruction=None)
     assert fresh.obs_encoder.instruction_emb.abs().sum() == 0
     fresh.load_state_dict(state)
-    torch.testing.assert_close(fresh.encode(obs_window(2))[0], policy.encode(obs_window(2))[0])
+    torch.testing.assert_close(fresh.encode(obs_window(2)), policy.encode(obs_window(2)))
 
 
 @pytest.mark.parametrize("top_k", [1, 2])

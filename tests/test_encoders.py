@@ -133,19 +133,19 @@ def _obs_encoder(**kw):
                               normalizer=norm, **kw)
 
 
-def test_observation_encoder_condition_layout_and_point_features():
-    enc = _obs_encoder(point_features_key="point_features")
+def test_observation_encoder_condition_layout():
+    enc = _obs_encoder()
     assert enc.frame_dim == 24 and enc.out_dim == 48
     td = TensorDict({("obs", "point_cloud"): torch.randn(3, 2, 32, 6), ("obs", "agent_pos"): torch.randn(3, 2, 4)},
                     [3])
     enc(td)
     cond = td["condition"]
-    assert cond.shape == (3, 48) and td["point_features"].shape == (3, 2, 32, 256)
+    assert cond.shape == (3, 48)
     # oldest frame first, keys in order: [pc_0, state_0, pc_1, state_1]
     pc1 = enc.encoders["point_cloud"](td["obs", "point_cloud"][:, 1])
     assert torch.allclose(cond[:, 24:32], pc1, atol=1e-6)
     assert enc.in_keys == [("obs", "point_cloud"), ("obs", "agent_pos")]
-    assert enc.out_keys == ["condition", "point_features"]
+    assert enc.out_keys == ["condition"]
 
 
 def test_observation_encoder_bad_shape_is_clear():

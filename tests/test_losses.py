@@ -22,11 +22,10 @@ def _setup(**cfg):
 
 
 def test_diffusion_loss_keys_backward_and_encoder_outputs():
-    policy, loss, td = _setup(point_features_key="point_features")
+    policy, loss, td = _setup()
     out = loss(td)
     assert "loss_diffusion" in out.keys() and out["loss_diffusion"].requires_grad
     assert td["condition"].shape == (4, policy.obs_encoder.out_dim) and td["condition"].requires_grad
-    assert td["point_features"].shape == (4, 2, 32, 256)
     out["loss_diffusion"].backward()
     assert all(p.grad is not None for p in policy.noise_net.parameters())
     assert ("obs", "agent_pos") in loss.in_keys and "action_is_pad" in loss.in_keys

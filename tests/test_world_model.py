@@ -2,7 +2,6 @@
 the DGWM loss's keys, dynamics schedule and gradient paths."""
 
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -68,7 +67,6 @@ def _synthetic_transition(size=64, num_points=512):
 def real_transition():
     """One (obs, action, next_obs) transition of adroit/hammer at 64x64 (synthetic planes if envs is unavailable)."""
     try:
-        os.environ.setdefault("MUJOCO_GL", "egl")
         from envs import make_env
     except Exception:  # envs missing or broken: the world model can still be tested
         return _synthetic_transition() + ("synthetic",)
@@ -220,20 +218,15 @@ def test_dgwm_loss_keys_schedule_and_gradients():
     assert _grads_nonzero(local.point_mlp) and _grads_nonzero(glob.stem)
 
 
-def test_dgwm_loss_reads_policy_features_from_batch_and_subbatches():
+def test_dgwm_loss_renders_only_its_subbatch():
     loss_fn, local, glob = _make_loss(dynamics_start_step=0, render_subbatch=2, render_size=(12, 12))
     batch = _synthetic_batch()
-    feats = torch.randn(3, 2, 96, local.point_dim, requires_grad=True)
-    volume = torch.randn(3, glob.feature_dim, 8, 8, 8, requires_grad=True)
-    batch["dp4", "point_features"] = feats
-    batch["dp4", "global_volume"] = volume
+    cloud = batch["obs", "point_cloud"].requires_grad_(True)
     out = loss_fn(batch)
     sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
-    assert feats.grad is not None and feats.grad.abs().sum() > 0
-    assert volume.grad is not None and volume.grad.abs().sum() > 0
-    # Only two of the three samples were rendered; the encoders were not used.
-    assert (feats.grad.flatten(1).abs().sum(-1) > 0).sum() == 2
-    assert all(p.grad is None for p in local.parameters())
+    # Only two of the three samples were encoded and rendered; the encoders learn from them.
+    assert (cloud.grad[:, -1].flatten(1).abs().sum(-1) > 0).sum() == 2
+    assert _grads_nonzero(local.point_mlp) and _grads_nonzero(glob.stem)
     # next_is_pad removes the 4D loss.
     batch["next_is_pad"] = torch.ones(3, dtype=torch.bool)
     assert loss_fn(batch)["loss_dynamics_rgb"] == 0
@@ -245,8 +238,7 @@ def test_dgwm_loss_errors():
     loss_fn, local, glob = _make_loss()
     with pytest.raises(ValueError, match="global_encoder"):
         DynamicGaussianWorldModelLoss(loss_fn.regressor, loss_fn.deformation, local, None)
-    no_local = DynamicGaussianWorldModelLoss(loss_fn.regressor, loss_fn.deformation, None, glob)
-    with pytest.raises(KeyError, match="point_features"):
-        no_local(_synthetic_batch())
+    with pytest.raises(ValueError, match="local_encoder"):
+        DynamicGaussianWorldModelLoss(loss_fn.regressor, loss_fn.deformation, None, glob)
     with pytest.raises(ValueError, match="not an accepted"):
         loss_fn.set_keys(bogus="x")

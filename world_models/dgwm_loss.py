@@ -15,10 +15,9 @@ are not theirs to explain. Samples with ``next_is_pad`` get no 4D loss.
 
 Reads (batch TensorDict ``[B]``, keys settable with ``set_keys``): ``("obs", "pixels"|"depth"|"intrinsics"|
 "extrinsics"|"point_cloud")`` ``[B, To, (V), ...]``, ``("next_obs", ...)`` ``[B, (V), ...]``, ``action [B, Tp, A]``,
-``next_is_pad [B]`` (optional), and the policy encoder's outputs if present: ``("dp4", "point_features")``
-``[B, (To), N, C_local]`` and ``("dp4", "global_volume")`` ``[B, (To), C, D, H, W]``. Missing encoder outputs are
-computed with the ``local_encoder`` / ``global_encoder`` given to the constructor (pass the policy's own modules so
-the world model trains them). Returns ``loss_gaussian_rgb``, ``loss_gaussian_depth``, ``loss_dynamics_rgb``,
+``next_is_pad [B]`` (optional). The per-point features and the feature volume are computed on the rendered
+sub-batch only, with the ``local_encoder`` / ``global_encoder`` given to the constructor (pass the policy's own
+modules so the world model trains them). Returns ``loss_gaussian_rgb``, ``loss_gaussian_depth``, ``loss_dynamics_rgb``,
 ``loss_dynamics_depth`` (already weighted; the 4D ones are 0 before ``dynamics_start_step``) and unweighted
 diagnostics (``gaussian_rgb_l1``, ..., ``dynamics_active``, ``world_model_step``).
 """
@@ -77,11 +76,11 @@ class DynamicGaussianWorldModelLoss(LossModule):
     Args:
         regressor: per-point features -> Gaussians (its ``local_dim``/``global_dim`` must match the features).
         deformation: Gaussians + regressor hidden features + ``a_t`` -> next Gaussians.
-        local_encoder: used when ``("dp4", "point_features")`` is missing; a module with
+        local_encoder: the per-point features (needed whenever ``regressor.local_dim > 0``): a module with
             ``forward_points(cloud) -> (per_point [B, N, C], pooled)`` (DP3's ``PointCloudEncoder``) or a callable
             returning ``[B, N, C]``.
-        global_encoder: an ``encoders.voxel_encoder.VoxelEncoder``; samples the global volume at the points (needed
-            whenever ``regressor.global_dim > 0``) and computes the volume when it is not in the batch.
+        global_encoder: an ``encoders.voxel_encoder.VoxelEncoder`` (needed whenever ``regressor.global_dim > 0``):
+            computes the feature volume and samples it at the points.
         lambda_rgb, lambda_depth: weights of the RGB and depth L1 terms; lambda_3d, lambda_4d: weights of the
             reconstruction and prediction parts (each ``loss_*`` is ``lambda_{3d|4d} * lambda_{rgb|depth} * L1``).
         dynamics_start_step: the 4D part is off before this many steps (DP4: 500); see :meth:`set_step`.
@@ -106,8 +105,6 @@ class DynamicGaussianWorldModelLoss(LossModule):
         next_extrinsics: tuple = ("next_obs", "extrinsics")
         action: str = "action"
         next_is_pad: str = "next_is_pad"
-        point_features: tuple = ("dp4", "point_features")
-        global_volume: tuple = ("dp4", "global_volume")
 
     default_keys = _AcceptedKeys
 
@@ -131,6 +128,8 @@ class DynamicGaussianWorldModelLoss(LossModule):
         auto_step: bool = True,
     ):
         super().__init__()
+        if regressor.local_dim and local_encoder is None:
+            raise ValueError("regressor uses per-point features (local_dim > 0): pass the policy's local_encoder")
         if regressor.global_dim and global_encoder is None:
             raise ValueError("regressor uses global features (global_dim > 0): pass the policy's global_encoder")
         if render_subbatch is not None and render_subbatch <= 0:
@@ -172,8 +171,8 @@ class DynamicGaussianWorldModelLoss(LossModule):
     def encode_points(self, batch: TensorDictBase, index: torch.Tensor | None = None):
         """Current-frame points and their features: ``(xyz [b, N, 3], rgb [b, N, 3] | None, local, global)``.
 
-        Uses the policy's encoder outputs from the batch when present, else the encoders given to the constructor.
-        Override this hook if a policy stores its features differently.
+        Runs the encoders given to the constructor on the selected samples. Override this hook if a policy
+        computes its features differently.
         """
         keys = self.tensor_keys
         cloud = _last_frame(batch.get(keys.point_cloud), 2)
@@ -183,23 +182,10 @@ class DynamicGaussianWorldModelLoss(LossModule):
         rgb = cloud[..., 3:6].float() if cloud.shape[-1] >= 6 else None
         local = global_ = None
         if self.regressor.local_dim:
-            local = batch.get(keys.point_features, None)
-            if local is not None:
-                local = _last_frame(local, 2)
-                local = local[index] if index is not None else local
-            elif self.local_encoder is not None:
-                local = (self.local_encoder.forward_points(cloud)[0] if hasattr(self.local_encoder, "forward_points")
-                         else self.local_encoder(cloud))
-            else:
-                raise KeyError(f"batch has no {keys.point_features} and no local_encoder was given")
+            local = (self.local_encoder.forward_points(cloud)[0] if hasattr(self.local_encoder, "forward_points")
+                     else self.local_encoder(cloud))
         if self.regressor.global_dim:
-            volume = batch.get(keys.global_volume, None)
-            if volume is not None:
-                volume = _last_frame(volume, 4)
-                volume = volume[index] if index is not None else volume
-            else:
-                volume = self.global_encoder(cloud)[0]
-            global_ = self.global_encoder.sample(volume, xyz)
+            global_ = self.global_encoder.sample(self.global_encoder(cloud)[0], xyz)
         return xyz, rgb, local, global_
 
     # ---------------------------------------------------------------- observations

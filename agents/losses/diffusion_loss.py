@@ -3,9 +3,8 @@
 Reads ``("obs", key)`` ``[B, To, ...]``, ``action`` ``[B, Tp, A]`` and ``action_is_pad`` ``[B, Tp]``; normalises
 the actions, adds DDPM noise at a random step, and returns ``loss_diffusion``: the MSE between the network output
 and its target (the noise for "epsilon", the clean actions for "sample"), averaged over non-padded steps only.
-As a side effect it writes the encoder outputs into the batch (``condition`` and, when the encoder is configured
-for them, per-point features), with gradients attached, so auxiliary losses in a
-:class:`~agents.losses.composite.CompositeLoss` can read and train through them.
+As a side effect it writes the encoder's ``condition`` ``[B, D]`` into the batch, with gradients attached, so
+auxiliary losses in a :class:`~agents.losses.composite.CompositeLoss` can read and train through it.
 """
 
 from __future__ import annotations
@@ -35,14 +34,12 @@ class DiffusionLoss(LossModule):
             action: clean demonstration actions ``[B, Tp, A]``.
             action_is_pad: bool ``[B, Tp]``, True where the action is padding past the episode end.
             condition: where the encoder's condition ``[B, To*D]`` is written.
-            point_features: where per-point features ``[B, To, N, C]`` are written (if the encoder makes them).
         """
 
         obs: NestedKey = "obs"
         action: NestedKey = "action"
         action_is_pad: NestedKey = "action_is_pad"
         condition: NestedKey = "condition"
-        point_features: NestedKey = "point_features"
 
     default_keys = _AcceptedKeys
     out_keys = ["loss_diffusion"]
@@ -67,10 +64,8 @@ class DiffusionLoss(LossModule):
         keys = self.tensor_keys
         policy = self.policy
         obs = tensordict.get(keys.obs)
-        condition, point_feats = policy.encode(obs)
+        condition = policy.encode(obs)
         tensordict.set(keys.condition, condition)
-        if point_feats is not None:
-            tensordict.set(keys.point_features, point_feats)
 
         action = policy.normalize_action(tensordict.get(keys.action).float())
         if action.shape[1:] != (policy.horizon, policy.action_dim):
