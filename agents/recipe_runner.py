@@ -15,7 +15,7 @@ import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-__all__ = ["run_agent_recipe", "suite_preset", "task_suite"]
+__all__ = ["presets_by_suite", "run_agent_recipe", "suite_preset", "task_suite"]
 
 
 def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **fields: Any) -> Any:
@@ -27,6 +27,15 @@ def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **f
     defaults = suite_defaults(suite)
     data_config = DataConfig(**{"stop_after_success": defaults.stop_after_success, **data})
     return config_class(task=defaults.default_task, data=data_config, **fields)
+
+
+def presets_by_suite(adroit: Mapping[str, Callable[[str], Any]], table_top: Mapping[str, Callable[[str], Any]]
+                     ) -> dict[str, dict[str, Callable[[], Any]]]:
+    """``{suite: {name: () -> config}}`` from presets ``suite -> config``: ``adroit`` for Adroit, ``table_top`` for
+    MetaWorld and ManiSkill (ManiSkill starts from MetaWorld's budgets, not tuned there yet)."""
+    groups = {"adroit": adroit, "metaworld": table_top, "maniskill": table_top}
+    return {suite: {name: functools.partial(make, suite) for name, make in group.items()}
+            for suite, group in groups.items()}
 
 
 def _task_flag(argv: Sequence[str]) -> str | None:

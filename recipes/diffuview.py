@@ -15,20 +15,17 @@ the suite pinned to MetaWorld.
 
 from __future__ import annotations
 
-from functools import partial
-
 from agents.diffuview import DiffuViewConfig, DiffuViewRunConfig
 from agents.imitation import replace_model
-from agents.recipe_runner import run_agent_recipe, suite_preset
+from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset
 from agents.training import EvalConfig, TrainConfig
-from envs.suite_defaults import SUITE_DEFAULTS
 
 
 def quick(suite: str) -> DiffuViewRunConfig:
     """CPU: 10 demos (ending at success where the suite does), 64x64 renders (resized to the 32x32 backbone),
     600 steps of batch 16 (~1-4 s a step on one shared core with the frozen backbone)."""
     return suite_preset(
-        DiffuViewRunConfig, suite, model=DiffuViewConfig.quick(), data=dict(num_demos=10, image_size=(64, 64)),
+        DiffuViewRunConfig, suite, model=DiffuViewConfig.quick(), data={"num_demos": 10, "image_size": (64, 64)},
         train=TrainConfig(steps=600, batch_size=16, lr=3e-4, warmup_steps=50, eval_every=300,
                           checkpoint_every=300, log_every=25),
         eval=EvalConfig(episodes=20, best_k=2),
@@ -38,14 +35,14 @@ def quick(suite: str) -> DiffuViewRunConfig:
 def paper(suite: str) -> DiffuViewRunConfig:
     """The paper's policy (8 MoE blocks, width 768, To 2, chunk 10, DDIM 10) on 256x256 renders (GPU)."""
     return suite_preset(
-        DiffuViewRunConfig, suite, model=DiffuViewConfig.paper(), data=dict(num_demos=10, image_size=(256, 256)),
+        DiffuViewRunConfig, suite, model=DiffuViewConfig.paper(), data={"num_demos": 10, "image_size": (256, 256)},
         train=TrainConfig(steps=40_000, batch_size=64, lr=1e-4, warmup_steps=1000, eval_every=4000,
                           checkpoint_every=2000),
         eval=EvalConfig(episodes=20, best_k=5),
     )
 
 
-PRESETS = {suite: {"quick": partial(quick, suite), "paper": partial(paper, suite)} for suite in SUITE_DEFAULTS}
+PRESETS = presets_by_suite(adroit={"quick": quick, "paper": paper}, table_top={"quick": quick, "paper": paper})
 """{suite: {preset: () -> DiffuViewRunConfig}}"""
 
 

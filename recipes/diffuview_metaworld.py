@@ -16,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `recipes.diffuview` also when run as a script
 
-from recipes import diffuview  # noqa: E402
+from recipes import diffuview
 
 
 def main(argv=None) -> dict:

@@ -11,21 +11,19 @@ demos, evaluation episodes and seeds as DP3 and DP4.
 
 from __future__ import annotations
 
-from functools import partial
-
 from agents.dp import DPConfig, DPRunConfig
-from agents.recipe_runner import run_agent_recipe, suite_preset
+from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset
 from agents.training import EvalConfig, TrainConfig
 
 
-def adroit_quick(suite: str = "adroit") -> DPRunConfig:
+def adroit_quick(suite: str) -> DPRunConfig:
     """CPU, DP3's and DP4's Adroit budget (the ``dp_adroit_table`` sweep): small UNet, DP3's short horizon
     (4/2/3), the episode clock as an input, 10 full-length demos with the expert's DART noise, 2000 steps at batch
     32 on 2 threads, one evaluation of 20 episodes at the end."""
     return suite_preset(
         DPRunConfig, suite, model=DPConfig.quick(horizon=4, n_obs_steps=2, n_action_steps=3,
                                                  clock_key="episode_progress"),
-        data=dict(num_demos=10),
+        data={"num_demos": 10},
         train=TrainConfig(steps=2000, batch_size=32, warmup_steps=100, eval_every=2000, checkpoint_every=500,
                           num_threads=2),
         eval=EvalConfig(episodes=20, best_k=1),
@@ -42,7 +40,7 @@ def table_top_quick(suite: str) -> DPRunConfig:
     """
     return suite_preset(
         DPRunConfig, suite, model=DPConfig.quick(horizon=4, n_obs_steps=2, n_action_steps=3),
-        data=dict(num_demos=10),
+        data={"num_demos": 10},
         train=TrainConfig(steps=600, batch_size=32, warmup_steps=50, eval_every=300, checkpoint_every=300),
         eval=EvalConfig(episodes=20, best_k=3),
     )
@@ -51,17 +49,14 @@ def table_top_quick(suite: str) -> DPRunConfig:
 def paper(suite: str) -> DPRunConfig:
     """Diffusion Policy's CNN settings: UNet 512/1024/2048, horizon 16, To 2, Ta 8, batch 128 (GPU)."""
     return suite_preset(
-        DPRunConfig, suite, model=DPConfig.paper(), data=dict(num_demos=10),
+        DPRunConfig, suite, model=DPConfig.paper(), data={"num_demos": 10},
         train=TrainConfig(steps=60_000, batch_size=128, warmup_steps=500, eval_every=6000, checkpoint_every=2000),
         eval=EvalConfig(episodes=20, best_k=5),
     )
 
 
-PRESETS = {
-    "adroit": {"quick": adroit_quick, "paper": partial(paper, "adroit")},
-    **{suite: {"quick": partial(table_top_quick, suite), "paper": partial(paper, suite)}
-       for suite in ("metaworld", "maniskill")},
-}
+PRESETS = presets_by_suite(adroit={"quick": adroit_quick, "paper": paper},
+                           table_top={"quick": table_top_quick, "paper": paper})
 """{suite: {preset: () -> DPRunConfig}}"""
 
 

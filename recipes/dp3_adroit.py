@@ -14,7 +14,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `recipes.dp3` also when run as a script
 
-from recipes import dp3  # noqa: E402
+from recipes import dp3
 
 
 def main(argv=None) -> dict:

@@ -15,20 +15,18 @@ colour bar in metres (a copy per evaluation in ``eval/world_model_step_<step>.pn
 
 from __future__ import annotations
 
-from functools import partial
-
 from agents.dp4 import DP4Config, DP4RunConfig
-from agents.recipe_runner import run_agent_recipe, suite_preset
+from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset
 from agents.training import EvalConfig, TrainConfig
 
 
-def adroit_quick(suite: str = "adroit") -> DP4RunConfig:
+def adroit_quick(suite: str) -> DP4RunConfig:
     """The main job, <= 30 min on 2 CPU cores: small UNet, 12^3 grid, 2 renders of 32 px per step, the episode
     clock as an input, 10 demos with the expert's DART noise (hammer, door: 0.05), 2000 steps at batch 32 on 2
     threads (dynamics from step 150), one evaluation of 20 episodes at the end. Sized on validation episodes
     (docs/adroit_learning.md): DP4 on hammer read 55 % at step 1000 and 80 % at step 2000 there."""
     return suite_preset(
-        DP4RunConfig, suite, model=DP4Config.quick(clock_key="episode_progress"), data=dict(num_demos=10),
+        DP4RunConfig, suite, model=DP4Config.quick(clock_key="episode_progress"), data={"num_demos": 10},
         train=TrainConfig(steps=2000, batch_size=32, lr=1e-4, warmup_steps=100, eval_every=2000,
                           checkpoint_every=500, log_every=50, num_threads=2),
         eval=EvalConfig(episodes=20, best_k=1),
@@ -40,7 +38,7 @@ def table_top_quick(suite: str) -> DP4RunConfig:
     (dynamics from step 150), 10 eval episodes; demos end once success has held (MetaWorld's budget; ManiSkill
     runs with it too, not tuned there)."""
     return suite_preset(
-        DP4RunConfig, suite, model=DP4Config.quick(), data=dict(num_demos=10),
+        DP4RunConfig, suite, model=DP4Config.quick(), data={"num_demos": 10},
         train=TrainConfig(steps=1000, batch_size=32, lr=1e-4, warmup_steps=100, eval_every=1000,
                           checkpoint_every=500, log_every=50),
         eval=EvalConfig(episodes=10, best_k=1),
@@ -50,17 +48,14 @@ def table_top_quick(suite: str) -> DP4RunConfig:
 def paper(suite: str) -> DP4RunConfig:
     """DP4's settings (GPU): DP3's UNet, batch 32, 512 points, dynamics from step 500, 64^3 grid, 10 demos."""
     return suite_preset(
-        DP4RunConfig, suite, model=DP4Config.paper(), data=dict(num_demos=10, num_points=512),
+        DP4RunConfig, suite, model=DP4Config.paper(), data={"num_demos": 10, "num_points": 512},
         train=TrainConfig(steps=100_000, batch_size=32, warmup_steps=500, eval_every=10_000, checkpoint_every=5000),
         eval=EvalConfig(episodes=20, best_k=5),
     )
 
 
-PRESETS = {
-    "adroit": {"quick": adroit_quick, "paper": partial(paper, "adroit")},
-    **{suite: {"quick": partial(table_top_quick, suite), "paper": partial(paper, suite)}
-       for suite in ("metaworld", "maniskill")},
-}
+PRESETS = presets_by_suite(adroit={"quick": adroit_quick, "paper": paper},
+                           table_top={"quick": table_top_quick, "paper": paper})
 """{suite: {preset: () -> DP4RunConfig}}"""
 
 

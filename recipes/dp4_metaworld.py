@@ -15,7 +15,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `recipes.dp4` also when run as a script
 
-from recipes import dp4  # noqa: E402
+from recipes import dp4
 
 
 def main(argv=None) -> dict:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # `recipes.dp` also when run as a script
 
-from recipes import dp  # noqa: E402
+from recipes import dp
 
 
 def main(argv=None) -> dict:
