@@ -9,6 +9,7 @@ says so (:func:`disk_full_error`).
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import hashlib
 import json
@@ -16,7 +17,7 @@ import os
 import re
 import shutil
 import uuid
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,22 @@ def disk_full_error(err: BaseException, what: str, target: Path) -> OSError | No
     return OSError(err.errno, f"the disk is full: could not write the {what} {target}; nothing was cached (the "
                               f"partial folder is removed). Free some space or point RL4D_CACHE at a disk with room, "
                               "then run again")
+
+
+@contextlib.contextmanager
+def cache_write(tmp: Path, what: str, target: Path) -> Iterator[None]:
+    """Around writing the cache folder ``target`` in ``tmp``: an ``OSError`` of a full disk is re-raised as
+    :func:`disk_full_error`'s message, and ``tmp`` is removed at the end either way (a published folder was
+    renamed away from it)."""
+    try:
+        yield
+    except OSError as err:
+        full = disk_full_error(err, what, target)
+        if full is None:
+            raise
+        raise full from err
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def config_hash(config: dict) -> str:
@@ -143,6 +160,16 @@ def open_storage(path: Path, columns: dict, what: str, hint: str) -> TensorDictB
         return TensorDict.load_memmap(storage)
     except Exception as err:
         raise DamagedCacheError(f"{what} storage {storage} cannot be opened ({err}); {hint}") from err
+
+
+def check_checksums(path: Path, data: TensorDictBase, metadata: dict, what: str, hint: str,
+                    legacy_checksum: Callable[[TensorDictBase], str]) -> None:
+    """Check ``data`` against its folder's metadata: per column when the folder records column checksums, else the
+    one checksum of folders written before them (``legacy_checksum(data)``)."""
+    if "column_checksums" in metadata:
+        check_column_checksums(path, data, metadata, what, hint)
+    else:
+        check_checksum(path, legacy_checksum(data), metadata, what, hint)
 
 
 def check_checksum(path: Path, actual: str, metadata: dict, what: str, hint: str) -> None:

@@ -68,7 +68,8 @@ def write_imported_demos(columns: Mapping[str, torch.Tensor], episode_ends: np.n
                          max_episode_steps: int | None = None):
     """Lay out per-frame ``columns`` ``{key: [T_total, ...]}`` with episodes ending at ``episode_ends`` (cumulative
     frame counts) as demo rows and publish them in the demo cache under ``config``'s key (reused when present)."""
-    from envs.demos import FORMAT_VERSION, DemoDataset, _checksum, _rl4d_version, demo_cache_dir
+    from envs.demo_collection import _rl4d_version
+    from envs.demo_dataset import FORMAT_VERSION, DemoDataset, _checksum, demo_cache_dir
 
     config = {**config, "task": task, "max_episode_steps": max_episode_steps, "format_version": FORMAT_VERSION}
     key = config_hash(config)

@@ -29,12 +29,9 @@ import datetime
 import hashlib
 import math
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
-
-os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import torch
@@ -43,12 +40,11 @@ from tensordict import TensorDict, TensorDictBase
 from envs.cache_files import (
     METADATA_FILE,  # noqa: F401 - re-exported: envs.multiview_data.METADATA_FILE
     STORAGE_DIR,
-    check_checksum,
-    check_column_checksums,
+    cache_write,
+    check_checksums,
     column_checksums,
     column_manifest,
     config_hash,
-    disk_full_error,
     open_storage,
     publish_folder,
     read_metadata,
@@ -280,10 +276,8 @@ class MultiViewDataset:
                 f"multi-view storage {path / STORAGE_DIR} has shape {list(store.batch_size)}, metadata says "
                 f"{shape}; {hint}"
             )
-        if verify and "column_checksums" in metadata:
-            check_column_checksums(path, store, metadata, "multi-view", hint)
-        elif verify:
-            check_checksum(path, _checksum(store), metadata, "multi-view", hint)
+        if verify:
+            check_checksums(path, store, metadata, "multi-view", hint, _checksum)
         return cls(path, store, metadata)
 
     # ------------------------------------------------------------------ views of the data
@@ -607,7 +601,7 @@ def build_multiview_dataset(
     picks = _pick_states(demos, int(num_states), int(seed))
     task_dir.mkdir(parents=True, exist_ok=True)
     tmp = temp_folder_for(target)
-    try:
+    with cache_write(tmp, "multi-view cache", target):
         store, stats = _generate_into(
             tmp / STORAGE_DIR,
             task,
@@ -636,11 +630,4 @@ def build_multiview_dataset(
         }
         del store
         publish_folder(tmp, target, metadata, MultiViewDataset.load)
-    except OSError as err:
-        full = disk_full_error(err, "multi-view cache", target)
-        if full is None:
-            raise
-        raise full from err
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return MultiViewDataset.load(target)

@@ -12,7 +12,7 @@ import torch
 from _faults import full_disk_at
 
 from agents.training.user_errors import is_run_failure, is_user_error
-from envs import demos
+from envs import demo_collection, demos
 from envs.demos import DemoDataset, collect_demos, replay_episode
 from envs.window_sampler import WindowSampler
 
@@ -77,17 +77,16 @@ def test_cache_reuse_does_not_recollect(state_demos, cache, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("collected again instead of reusing the cache")
 
-    monkeypatch.setattr(demos, "_collect_into", boom)
+    monkeypatch.setattr(demo_collection, "_collect_into", boom)
     again = collect_demos(TASK, 2, seed=0, env_kwargs=STATE_KWARGS, cache_dir=cache, progress=False)
     assert again.path == state_demos.path
     with pytest.raises(AssertionError, match="collected again"):  # a different key does collect
         collect_demos(TASK, 2, seed=1, env_kwargs=STATE_KWARGS, cache_dir=cache, progress=False)
 
 
-def test_same_seed_same_demos_in_another_cache_and_env_var(state_demos, tmp_path, monkeypatch):
-    monkeypatch.setenv("RL4D_CACHE", str(tmp_path))
+def test_same_seed_same_demos_in_another_cache_and_env_var(state_demos, rl4d_cache):
     other = collect_demos(TASK, 2, seed=0, env_kwargs=STATE_KWARGS, progress=False)
-    assert other.path.is_relative_to(tmp_path / "demos")
+    assert other.path.is_relative_to(rl4d_cache / "demos")
     assert other.path.name == state_demos.path.name  # same key
     assert (other.data == state_demos.data).all()
 
@@ -219,7 +218,7 @@ def test_a_cached_superset_of_observations_serves_a_subset(tmp_path, monkeypatch
         raise AssertionError("collected again instead of reusing the superset")
 
     with monkeypatch.context() as m:
-        m.setattr(demos, "_collect_into", boom)
+        m.setattr(demo_collection, "_collect_into", boom)
         reused = collect_demos(TASK, 1, seed=0, env_kwargs=subset, cache_dir=tmp_path, progress=False)
         assert reused.path == full.path
         with pytest.raises(AssertionError, match="collected again"):
@@ -320,14 +319,14 @@ def test_a_full_disk_while_caching_demos_leaves_nothing_and_says_so(tmp_path, mo
 def test_a_cache_deleted_during_the_collection_is_one_clear_error(tmp_path, monkeypatch):
     import shutil
 
-    real = demos._collect_into
+    real = demo_collection._collect_into
 
     def collect_then_delete_the_cache(tmp, *args, **kwargs):
         metadata = real(tmp, *args, **kwargs)
         shutil.rmtree(tmp_path / "cache")  # the user removes the cache while the expert runs
         return metadata
 
-    monkeypatch.setattr(demos, "_collect_into", collect_then_delete_the_cache)
+    monkeypatch.setattr(demo_collection, "_collect_into", collect_then_delete_the_cache)
     with pytest.raises(FileNotFoundError, match=r"was deleted during the collection .*nothing was cached, run again") as e:
         collect_demos(TASK, 1, seed=3, env_kwargs={**STATE_KWARGS, "max_episode_steps": 65},
                       cache_dir=tmp_path / "cache", progress=False)
