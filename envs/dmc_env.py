@@ -9,7 +9,7 @@ What rl4d adds on top (the same keys and conventions as the other MuJoCo suites,
 * ``pixels``, metric z-``depth``, ``intrinsics``, OpenCV camera-to-world ``extrinsics`` and the world-frame cropped,
   FPS-sampled ``point_cloud``, rendered by rl4d's one-pass ``MujocoRGBDRenderer`` on the dm_control physics'
   ``model``/``data`` (``DMControlEnv(from_pixels=True)`` gives RGB only, through ``physics.render``, which needs a
-  second call for depth; measured 13x slower per 84x84 RGB-D step, docs/envs.md);
+  second call for depth; measured 11.5x slower per 84x84 RGB-D step, docs/envs.md);
 * ``success`` from the reward (``reward >= DMCTask.success_reward``), ``instruction``, ``set_camera_shift``;
 * rl4d's seeding: every reset reseeds the task's random state with the episode seed (as ``DMControlEnv.set_seed``
   does, but per episode), so ``set_next_episode_seed`` replays an episode's initial state;
