@@ -33,7 +33,7 @@ else
   "$PY" -m pip install -q -c scripts/constraints.txt --config-settings editable_mode=compat -e ".[dev,text]"
 fi
 "$PY" - <<'PY'
-import numpy, torch, torchrl, tensordict, mujoco, metaworld, gymnasium_robotics, mani_skill, sapien  # noqa: F401
+import numpy, torch, torchrl, tensordict, mujoco, metaworld, gymnasium_robotics, mani_skill, sapien, dm_control  # noqa: F401
 print(f"[install] ok: torch {torch.__version__} (cuda={torch.cuda.is_available()}), torchrl {torchrl.__version__}, "
       f"tensordict {tensordict.__version__}, mujoco {mujoco.__version__}, mani-skill {mani_skill.__version__}, "
       f"numpy {numpy.__version__}")
