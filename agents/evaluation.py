@@ -45,7 +45,7 @@ from agents.training import distributed
 from agents.training.config import EvalConfig
 
 __all__ = ["Evaluator", "best_k_label", "evaluate_policy", "make_shifted_env", "metric_scale", "results_table",
-           "save_video", "summarize_runs"]
+           "summarize_runs"]
 
 log = logging.getLogger(__name__)
 
@@ -70,21 +70,41 @@ class _ConsecutiveSeeds(TransformedEnv):
 
     ``SerialEnv`` / ``ParallelEnv.set_seed(s)`` seed their copies in a chain, each with the seed the previous
     copy's ``set_seed`` returns; TorchRL's default is a hash of it, which made copy j's episodes depend on
-    ``n_envs``. With this layer copy j gets ``s + j``: the seed a single env would get for the same episode."""
+    ``n_envs``. With this layer copy j gets ``s + j``: the seed a single env would get for the same episode.
+    It also tells a ``VideoFrames`` transform the copy's seed (episode ``i`` is seed ``cfg.seed + i``) and hands its
+    clips over through :meth:`take_video_frames` (``SerialEnv`` / ``ParallelEnv`` call it on every copy)."""
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         self.base_env.set_seed(seed, static_seed=True)
+        if (frames := self._video_frames()) is not None:
+            frames.start_seed(seed)
         return seed if seed is None or static_seed else seed + 1
 
+    def _video_frames(self):
+        from agents.video_frames import VideoFrames
 
-def _consecutive_seeds_env(env_factory: Callable[[], EnvBase], end_at_success: bool = False) -> EnvBase:
+        return next((t for t in self.transform if isinstance(t, VideoFrames)), None)
+
+    def take_video_frames(self) -> dict[int, np.ndarray]:
+        """``{seed: uint8 [T, h, w, 3]}`` recorded since the last call ({} without a ``VideoFrames``)."""
+        frames = self._video_frames()
+        return frames.take_frames() if frames is not None else {}
+
+
+def _consecutive_seeds_env(env_factory: Callable[[], EnvBase], end_at_success: bool = False,
+                           video: tuple[int, tuple[int, ...]] | None = None) -> EnvBase:
     """Module-level (picklable through ``functools.partial``) so ``ParallelEnv`` workers can build it; with
-    ``end_at_success`` an episode terminates at its first success (``TerminateOnSuccess``)."""
+    ``end_at_success`` an episode terminates at its first success (``TerminateOnSuccess``); ``video = (size,
+    seeds)`` records the episodes of those seeds at that size (``agents.video_frames.VideoFrames``)."""
     env = _ConsecutiveSeeds(env_factory(), auto_unwrap=False)  # keep the factory's env whole, layer on top
     if end_at_success:
         from envs.transforms import TerminateOnSuccess
 
         env.append_transform(TerminateOnSuccess())
+    if video is not None:  # after TerminateOnSuccess: it sees the done that ends an episode at its success
+        from agents.video_frames import VideoFrames
+
+        env.append_transform(VideoFrames(*video))
     return env
 
 
@@ -97,23 +117,6 @@ def _with_init_tracker(env: EnvBase) -> EnvBase:
         env.append_transform(InitTracker())
         return env
     return TransformedEnv(env, InitTracker())
-
-
-def save_video(frames: np.ndarray | torch.Tensor, path: str | Path, fps: int = 20) -> Path:
-    """Write uint8 frames ``[T, H, W, 3]`` (or ``[T, V, H, W, 3]``, tiled horizontally) as a looping GIF."""
-    import imageio.v3 as iio
-
-    frames = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
-    if frames.ndim == 5:
-        frames = np.concatenate(list(frames.transpose(1, 0, 2, 3, 4)), axis=2)
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ValueError(f"expected frames [T, H, W, 3] or [T, V, H, W, 3], got {frames.shape}")
-    if frames.dtype != np.uint8:
-        raise ValueError(f"expected uint8 frames, got {frames.dtype}")
-    path = Path(path).with_suffix(".gif")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(path, frames, duration=1000.0 / fps, loop=0)
-    return path
 
 
 class Evaluator:
@@ -142,8 +145,11 @@ class Evaluator:
         self.progress = progress
         factory = (functools.partial(make_shifted_env, env_factory, cfg.camera_shift_deg)
                    if cfg.camera_shift_deg else env_factory)
-        self.env_factory = functools.partial(_consecutive_seeds_env, factory, end_at_success=cfg.end_at_success)
         self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.video_seeds = self._video_seeds(cfg) if cfg.save_video and self.out_dir is not None else ()
+        video = (cfg.video_size, self.video_seeds) if self.video_seeds else None
+        self.env_factory = functools.partial(_consecutive_seeds_env, factory, end_at_success=cfg.end_at_success,
+                                             video=video)
         self.policy_factory = policy_factory
         self.device = torch.device(device) if device is not None else None
         self._env: EnvBase | None = None
@@ -200,7 +206,7 @@ class Evaluator:
                               policy_device=self.device, env_device=env.device, storing_device="cpu",
                               auto_register_policy_transforms=True, trust_policy=True)
         episodes: list[dict[str, Any]] = []
-        video = None
+        clips: dict[int, np.ndarray] = {}  # seed -> frames of the episodes the video shows
         waves, rollout_s = cfg.episodes // n, 0.0
         my_waves = range(distributed.rank(), waves, distributed.world_size())  # all of them in one process
         what = "evaluation" if step is None else f"evaluation at step {step}"
@@ -223,8 +229,9 @@ class Evaluator:
                 for j in range(n):
                     episodes.append(self._episode_record(rollout[j], ends[j], wave, j, wave_seed,
                                                          end_at_success=cfg.end_at_success))
-                if wave == 0 and cfg.save_video and self.out_dir is not None:
-                    video = self._save_first_video(rollout[0], episodes[-n]["length"] - 1, step)
+                if set(self.video_seeds) & set(range(wave_seed, wave_seed + n)):
+                    for copy_clips in env.take_video_frames():
+                        clips.update(copy_clips)
                 bar.update(n)
                 bar.set_postfix(success=f"{sum(e['success'] for e in episodes)}/{len(episodes)}")
         except EnvWorkerHung as err:
@@ -242,6 +249,7 @@ class Evaluator:
             collector.shutdown(close_env=False)
             del collector
         self._calls += 1
+        video = self._save_video(clips, episodes, step) if self.video_seeds and distributed.is_main() else None
         episodes, rollout_s = _gather_episodes(episodes, rollout_s)
         result = {
             "success_rate": float(np.mean([e["success"] for e in episodes])),
@@ -313,15 +321,32 @@ class Evaluator:
             "return": float(reward.sum()), "length": end + 1,
         }
 
-    def _save_first_video(self, traj: TensorDictBase, end: int, step: int | None) -> Path | None:
-        if "pixels" not in traj.keys():
-            if self._calls == 0:
-                warnings.warn("eval.save_video is on but the env has no 'pixels' observation; no video saved",
-                              stacklevel=3)
+    @staticmethod
+    def _video_seeds(cfg: EvalConfig) -> tuple[int, ...]:
+        """Seeds of the episodes the video shows: the first ``cfg.video_episodes`` of the waves the main process
+        runs (all waves in one process; under torchrun rank 0's, the only rank that writes)."""
+        n, waves = cfg.n_envs, cfg.episodes // cfg.n_envs
+        seeds = [cfg.seed + w * n + j for w in range(0, waves, distributed.world_size()) for j in range(n)]
+        return tuple(seeds[: cfg.video_episodes])
+
+    def _save_video(self, clips: dict[int, np.ndarray], episodes: list[dict[str, Any]], step: int | None
+                    ) -> Path | None:
+        """The recorded episodes tiled in seed order (``agents.rollout_video``), each cut to its own length (the
+        frames after a cut episode's last step are not part of it); None when the env gave no frames."""
+        from agents.rollout_video import tile_episodes, write_video
+
+        if not clips:
+            if self._calls == 1:
+                warnings.warn("eval.save_video is on but the env has no 'pixels' observation (nor, on MuJoCo, "
+                              "'extrinsics' and 'intrinsics'); no video saved", stacklevel=3)
             return None
-        frames = torch.cat([traj.get("pixels")[: end + 1], traj.get(("next", "pixels"))[end: end + 1]])
+        by_seed = {e["seed"]: e for e in episodes}
+        shown = [s for s in self.video_seeds if s in clips and s in by_seed]
+        frames = [clips[s][: by_seed[s]["length"] + 1] for s in shown]
+        tiled = tile_episodes(frames, [by_seed[s]["success"] for s in shown],
+                              names=[f"ep {s - self.cfg.seed}" for s in shown])
         name = f"video_step_{step:08d}" if step is not None else f"video_{self._calls:04d}"
-        return save_video(frames, self.out_dir / name, fps=self.cfg.video_fps)
+        return write_video(tiled, self.out_dir / name, fps=self.cfg.video_fps)
 
 
 def _gather_episodes(episodes: list[dict[str, Any]], rollout_s: float) -> tuple[list[dict[str, Any]], float]:

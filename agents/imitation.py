@@ -148,8 +148,8 @@ def resolve_run(cfg: ImitationConfig, suite: str) -> ImitationConfig:
 
 def _env_observations(keys: Sequence[str], with_pixels: bool) -> tuple[str, ...]:
     wanted = list(dict.fromkeys(keys))
-    if with_pixels and "pixels" not in wanted:
-        wanted.append("pixels")  # evaluation videos
+    if with_pixels:  # evaluation videos: the policy's view, and its camera to re-render it at eval.video_size
+        wanted += [k for k in ("pixels", "intrinsics", "extrinsics") if k not in wanted]
     return tuple(wanted)
 
 

@@ -42,11 +42,12 @@ def test_evaluator_success_rates_video_and_json(tmp_path):
     assert res["episodes"] == 4 and len(res["per_episode"]) == 4
     assert 0.0 < res["seconds_per_episode"] < 60.0  # two waves of two 12-step episodes
     assert all(e["length"] == 12 for e in res["per_episode"])
-    assert res["video"].endswith("video_step_00000007.gif") and os.path.getsize(res["video"]) > 0
+    assert res["video"].endswith("video_step_00000007.mp4") and os.path.getsize(res["video"]) > 0
     import imageio.v3 as iio
 
     frames = iio.imread(res["video"], index=None)
-    assert frames.shape[0] == 13 and frames.shape[1:3] == (32, 32)  # 12 steps + the initial frame
+    assert frames.shape[0] == 13  # 12 steps + the initial frame
+    assert frames.shape[1:3] == (512, 512)  # eval.video_episodes 4 tiled 2 x 2 at eval.video_size 256
     saved = json.loads((tmp_path / "eval_step_00000007.json").read_text())
     assert saved["step"] == 7 and saved["success_rate"] == res["success_rate"]
 

@@ -188,7 +188,14 @@ class EvalConfig:
     best_k: int = _runtime(5)
     """the summary reports the mean of the best K evaluations (DP3's protocol) beside the final one."""
     save_video: bool = _runtime(True)
+    """one MP4 (GIF without ffmpeg) per evaluation: ``video_episodes`` episodes tiled, each marked green (success)
+    or red (failure) with its step counter, from the policy's camera at ``video_size`` (docs/training.md)."""
     video_fps: int = _runtime(20)
+    video_size: int = _runtime(256)
+    """height in pixels of each episode's tile; frames are re-rendered at this size only for the recorded
+    episodes, so the policy still sees its own image size (ManiSkill: its frames upscaled)."""
+    video_episodes: int = _runtime(4)
+    """how many episodes (the first ones, from seed ``seed`` on) the video shows; at most ``episodes``."""
     step_timeout_s: float = _runtime(300.0)
     """with ``parallel``: the longest wait for an env worker's reset or step before the evaluation stops with an
     error naming the worker (which is killed); generous, since a simulator's first render can take minutes
@@ -205,9 +212,10 @@ class EvalConfig:
     the last one (DP3's Adroit count; recorded as ``success_rate_last_step`` too)."""
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps"):
+        for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps", "video_episodes"):
             _check(getattr(self, name) >= 1, f"eval.{name} must be >= 1, got {getattr(self, name)}")
         _check(self.step_timeout_s > 0, f"eval.step_timeout_s must be > 0, got {self.step_timeout_s}")
+        _check(self.video_size >= 16, f"eval.video_size must be >= 16 pixels, got {self.video_size}")
         _check(self.n_envs <= self.episodes,
                f"eval.n_envs ({self.n_envs}) cannot exceed eval.episodes ({self.episodes})")
         _check(self.episodes % self.n_envs == 0,
