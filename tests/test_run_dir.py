@@ -99,12 +99,13 @@ def _tiny(run_dir, *extra):
 
 def _fake_dp3_run(run_dir, argv, agent="dp3"):
     """A run dir as a DP3 recipe run leaves it (config.json, one checkpoint, metrics) without training."""
+    from agents.dp3 import DP3RunConfig
     from agents.imitation import resolve_run
     from agents.training import parse_config
-    from recipes import dp3_metaworld
+    from recipes import dp3
 
-    cfg = resolve_run(parse_config(dp3_metaworld.DP3MetaWorldConfig, {"quick": dp3_metaworld.quick}, argv,
-                                   default_preset="quick"), suite="metaworld")
+    cfg = resolve_run(parse_config(DP3RunConfig, dp3.PRESETS["metaworld"], argv, default_preset="quick"),
+                      suite="metaworld")
     save_config(cfg, run_dir)
     CheckpointManager(run_dir / "checkpoints", agent=agent, config=cfg).save(4, nn.Linear(1, 1), {"x": 1})
     (run_dir / "metrics.jsonl").write_text('{"step": 4}\n')
