@@ -1,9 +1,10 @@
 """Typed run configs: dataclasses validated in ``__post_init__``, CLI overrides through ``tyro``, presets.
 
-A recipe defines one dataclass that subclasses :class:`ExperimentConfig` (adding its model fields), a few preset
-functions, and calls :func:`parse_config`::
+Each agent defines one run config that subclasses :class:`ExperimentConfig` (adding its model fields, e.g.
+``agents.dp3.DP3RunConfig``); its recipe names a few presets and calls :func:`parse_config` (through
+``agents.recipe_runner``)::
 
-    cfg = parse_config(DP3MetaWorldConfig, presets={"quick": quick, "paper": paper}, default_preset="quick")
+    cfg = parse_config(DP3RunConfig, presets={"quick": quick, "paper": paper}, default_preset="quick")
 
     $ python recipes/dp3_metaworld.py --preset quick --train.lr 3e-4 --wandb.mode online --eval.episodes 10
 
