@@ -48,6 +48,8 @@ class DP4Config(DP3Config):
     voxel_out_dim: int = 64               # pooled global feature in the policy's condition
     voxel_use_rgb: bool = True
     global_all_frames: bool = False       # a global feature per obs frame (True) or for the current frame only
+    global_condition: bool = True         # the pooled global feature in the policy's condition (False: only the
+    #                                       world model reads the voxel encoder, an ablation; see docs/adroit_learning.md)
     regressor_hidden_dim: int = 128
     regressor_layers: int = 3
     deformation_hidden_dim: int = 128
@@ -73,6 +75,9 @@ class DP4Config(DP3Config):
         for name in ("lambda_rgb", "lambda_depth", "lambda_3d", "lambda_4d", "world_model_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not self.global_condition and self.world_model == "none":
+            raise ValueError("global_condition=False with world_model='none' leaves the voxel encoder unused (that is "
+                             "DP3: run recipes/dp3.py)")
         if self.dynamics_start_step < 0:
             raise ValueError(f"dynamics_start_step must be >= 0, got {self.dynamics_start_step}")
         if self.render_subbatch is not None and self.render_subbatch < 1:
@@ -156,6 +161,7 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
         {cfg.point_cloud_key: local, **state_encoders(cfg, state_shape[-1])},
         glob, shapes=shapes, n_obs_steps=cfg.n_obs_steps, normalizer=MinMaxNormalizer(norm_dims),
         point_cloud_key=cfg.point_cloud_key, global_all_frames=cfg.global_all_frames,
+        global_condition=cfg.global_condition,
     )
     policy = make_unet_diffusion_policy(cfg, encoder, action_dim)
     diffusion = DiffusionLoss(policy)

@@ -67,6 +67,8 @@ class DP4ObservationEncoder(ObservationEncoder):
         shapes, n_obs_steps, normalizer, obs_prefix, condition_key: as for :class:`ObservationEncoder`.
         point_cloud_key: the cloud observation (``"point_cloud"``).
         global_all_frames: a global feature for every frame (True) or for the current frame only (False).
+        global_condition: put the pooled global feature into the condition (False: the condition is the local and
+            state features only, while the world model still reads ``global_encoder``'s volume; an ablation).
     """
 
     def __init__(
@@ -80,6 +82,7 @@ class DP4ObservationEncoder(ObservationEncoder):
         condition_key: str = "condition",
         point_cloud_key: str = "point_cloud",
         global_all_frames: bool = False,
+        global_condition: bool = True,
     ):
         super().__init__(encoders, shapes, n_obs_steps, normalizer, obs_prefix, condition_key)
         if point_cloud_key not in self.encoders or not hasattr(self.encoders[point_cloud_key], "forward_points"):
@@ -90,7 +93,8 @@ class DP4ObservationEncoder(ObservationEncoder):
         self.global_encoder = global_encoder
         self.point_cloud_key = point_cloud_key
         self.global_all_frames = global_all_frames
-        self.global_dim = global_encoder.out_dim * (n_obs_steps if global_all_frames else 1)
+        self.global_condition = global_condition
+        self.global_dim = global_encoder.out_dim * (n_obs_steps if global_all_frames else 1) * int(global_condition)
         self.out_dim = self.frame_dim * n_obs_steps + self.global_dim
 
     @property
@@ -104,6 +108,8 @@ class DP4ObservationEncoder(ObservationEncoder):
     def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """``{key: [B, To, ...]}`` (raw) -> condition ``[B, out_dim]``."""
         local_and_state = super().encode(obs)
+        if not self.global_condition:
+            return local_and_state
         cloud = obs[self.point_cloud_key]
         glob = self.global_encoder.pooled(cloud if self.global_all_frames else cloud[:, -1])
         return torch.cat((local_and_state, glob.reshape(cloud.shape[0], -1)), dim=-1)

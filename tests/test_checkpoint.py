@@ -153,6 +153,29 @@ def test_fingerprint_round_trip_via_dataclass_replace(tmp_path):
     assert dataclasses.is_dataclass(again.cfg)
 
 
+def test_field_added_since_the_checkpoint_resumes_only_at_its_default(tmp_path):
+    """A checkpoint written before a config field existed (its meta lacks the key) resumes when the field is at its
+    class default (the old code computed that), and is refused, naming the field, when it is not."""
+    from agents.training.config import fingerprint_defaults
+
+    trainer = _trainer(tmp_path / "r", steps=10)
+    trainer.fit()
+    defaults = fingerprint_defaults(trainer.cfg)
+    items = read_checkpoint_meta(trainer.checkpoints.checkpoints()[-1])["fingerprint_items"]
+    at_default = next(k for k, v in items.items() if k in defaults and v == defaults[k])
+    off_default = next(k for k, v in items.items() if k in defaults and v != defaults[k])
+    meta_path = trainer.checkpoints.checkpoints()[-1] / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    for dropped, ok in ((at_default, True), (off_default, False)):
+        changed = dict(meta, fingerprint="0" * 16, fingerprint_items={k: v for k, v in items.items() if k != dropped})
+        meta_path.write_text(json.dumps(changed))
+        if ok:
+            assert trainer.checkpoints.verify(meta_path.parent)["step"] == 10
+        else:
+            with pytest.raises(CheckpointMismatchError, match=re.escape(dropped)):
+                trainer.checkpoints.verify(meta_path.parent)
+
+
 # ------------------------------------------------------------------------------------------- damaged checkpoints
 def _dead_pid() -> int:
     child = subprocess.Popen([sys.executable, "-c", "pass"])

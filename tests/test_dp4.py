@@ -58,7 +58,7 @@ def make_batch(frames, batch_size: int = 3, action_dim: int = 26) -> TensorDict:
 
 
 def tiny_cfg(**overrides) -> DP4Config:
-    base = dict(down_dims=(16, 32), blocks_per_level=1,  # noqa: C408 diffusion_step_embed_dim=16, pc_hidden_dims=(16, 32),
+    base = dict(down_dims=(16, 32), blocks_per_level=1, diffusion_step_embed_dim=16, pc_hidden_dims=(16, 32),  # noqa: C408
                 pc_out_dim=16, state_hidden_dims=(16,), voxel_resolution=6, voxel_width=4, voxel_feature_dim=8,
                 voxel_out_dim=16, regressor_hidden_dim=16, regressor_layers=1, deformation_hidden_dim=16,
                 deformation_layers=1, render_subbatch=2, render_size=(12, 12), dynamics_start_step=3,
@@ -195,6 +195,27 @@ def test_labelled_preview_figure(frames, tmp_path):
     path = save_preview_figure(samples, wm.PREVIEW_COLUMNS, tmp_path / "p.png", title="t")
     width, height = Image.open(path).size
     assert width >= 8 * 128 and height >= 2 * 128
+
+
+def test_global_feature_out_of_the_condition(frames):
+    """global_condition=False: the condition is local + state only, and the world model still trains the voxel
+    encoder's volume (its stem gets a gradient from the world-model terms)."""
+    torch.manual_seed(0)
+    cfg = tiny_cfg(global_condition=False)
+    policy, loss = build(cfg, frames)
+    enc = policy.obs_encoder
+    assert enc.out_dim == TO * (cfg.pc_out_dim + 16)
+    batch = make_batch(frames)
+    loss.train()
+    loss.set_step(10)
+    out = loss(batch)
+    assert batch["condition"].shape == (3, enc.out_dim)
+    out["loss_diffusion"].backward(retain_graph=True)
+    assert enc.global_encoder.stem[0][0].weight.grad is None  # the policy no longer reads the voxel encoder
+    (out["loss_gaussian_rgb"] + out["loss_dynamics_rgb"]).backward()
+    assert enc.global_encoder.stem[0][0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="unused"):
+        tiny_cfg(global_condition=False, world_model="none")
 
 
 def test_config_validation():

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.training.config import config_fingerprint, config_to_dict, fingerprint_items
+from agents.training.config import config_fingerprint, config_to_dict, fingerprint_defaults, fingerprint_items
 from agents.training.user_errors import RunFailure, UserError, is_disk_full
 from envs.cache_files import remove_dead_temp_folders
 
@@ -328,8 +328,13 @@ class CheckpointManager:
             if meta["fingerprint"] != config_fingerprint(self.config):
                 now = fingerprint_items(self.config)
                 then = meta.get("fingerprint_items", {})
+                defaults = fingerprint_defaults(self.config)
+                # a field added since the checkpoint was written, at its default, computes what the old code did
                 diffs = [f"{k}: {then.get(k, '<absent>')!r} in checkpoint, {now.get(k, '<absent>')!r} now"
-                         for k in sorted(set(now) | set(then)) if then.get(k, "<absent>") != now.get(k, "<absent>")]
+                         for k in sorted(set(now) | set(then)) if then.get(k, "<absent>") != now.get(k, "<absent>")
+                         and not (k not in then and k in defaults and now[k] == defaults[k])]
+                if then and not diffs:
+                    return meta
                 raise CheckpointMismatchError(
                     f"checkpoint {path} was trained under a different config; differing fields: "
                     + ("; ".join(diffs) or "(fingerprint differs)")

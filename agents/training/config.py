@@ -403,6 +403,23 @@ def fingerprint_items(cfg: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def fingerprint_defaults(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"model.global_condition": True, ...}``: each fingerprinted field's *class default* (fields without one are
+    left out). Lets a checkpoint written before a field existed resume when the field is at its default."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cfg):
+        if not f.metadata.get("fingerprint", True):
+            continue
+        key, value = f"{prefix}{f.name}", getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(fingerprint_defaults(value, prefix=f"{key}."))
+        elif f.default is not dataclasses.MISSING:
+            out[key] = json.loads(json.dumps(f.default, default=str))
+        elif f.default_factory is not dataclasses.MISSING:
+            out[key] = json.loads(json.dumps(f.default_factory(), default=str))
+    return out
+
+
 def config_fingerprint(cfg: Any) -> str:
     """Short stable hash of :func:`fingerprint_items` (16 hex chars)."""
     blob = json.dumps(fingerprint_items(cfg), sort_keys=True)
