@@ -32,8 +32,8 @@ def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **f
 def presets_by_suite(adroit: Mapping[str, Callable[[str], Any]], table_top: Mapping[str, Callable[[str], Any]]
                      ) -> dict[str, dict[str, Callable[[], Any]]]:
     """``{suite: {name: () -> config}}`` from presets ``suite -> config``: ``adroit`` for Adroit, ``table_top`` for
-    MetaWorld and ManiSkill (ManiSkill starts from MetaWorld's budgets, not tuned there yet)."""
-    groups = {"adroit": adroit, "metaworld": table_top, "maniskill": table_top}
+    MetaWorld, ManiSkill and dm-control (the last two start from MetaWorld's budgets, not tuned there yet)."""
+    groups = {"adroit": adroit, "metaworld": table_top, "maniskill": table_top, "dmc": table_top}
     return {suite: {name: functools.partial(make, suite) for name, make in group.items()}
             for suite, group in groups.items()}
 

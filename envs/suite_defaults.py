@@ -1,4 +1,4 @@
-"""Defaults every agent's recipe shares per suite (Adroit, MetaWorld, ManiSkill), in one table.
+"""Defaults every agent's recipe shares per suite (Adroit, MetaWorld, ManiSkill, dm-control), in one table.
 
 The per-task defaults live with the task: the episode length in ``envs.tasks.TaskSpec.max_episode_steps``, the
 expert's DART demo noise in its expert module (``envs.demos.default_action_noise``). This module imports nothing
@@ -32,6 +32,7 @@ SUITE_DEFAULTS = {
     "adroit": SuiteDefaults(default_task="hammer", stop_after_success=False),
     "metaworld": SuiteDefaults(default_task="button-press-v3", stop_after_success=True),
     "maniskill": SuiteDefaults(default_task="PickCube-v1", stop_after_success=True),
+    "dmc": SuiteDefaults(default_task="reacher-easy", stop_after_success=True),
 }
 
 

@@ -106,6 +106,17 @@ def test_generic_recipe_takes_the_suite_presets_of_its_task(monkeypatch):
     assert dp.task == "adroit/hammer" and dp.data.stop_after_success and dp.train.steps == 600
 
 
+def test_every_generic_recipe_has_presets_for_every_suite(monkeypatch):
+    import importlib
+
+    from envs.suite_defaults import SUITE_DEFAULTS
+
+    for recipe in ("dp", "dp3", "dp4", "diffuview"):
+        assert set(importlib.import_module(f"recipes.{recipe}").PRESETS) == set(SUITE_DEFAULTS), recipe
+    dmc = _resolved("dp3", ["--task", "dmc/reacher-easy"], monkeypatch)
+    assert dmc.task == "dmc/reacher-easy" and dmc.data.stop_after_success
+
+
 def test_generic_recipe_refuses_a_suite_it_has_no_presets_for(monkeypatch):
     from agents.training.user_errors import ConfigError
 
