@@ -17,8 +17,8 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from tensordict import TensorDictBase
 from torch import nn
 
-from agents.normalizer import MinMaxNormalizer
 from agents.unet_diffusion import PREDICTION_TYPES
+from common.normalizer import MinMaxNormalizer
 from encoders.observation import ObservationEncoder
 
 

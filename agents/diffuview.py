@@ -46,9 +46,9 @@ from agents.imitation import AgentParts, ImitationConfig
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet
-from agents.normalizer import MinMaxNormalizer
 from agents.registry import AgentSpec
 from agents.training.user_errors import MissingInputError
+from common.normalizer import MinMaxNormalizer
 from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
 from encoders.diffuview.observation import DiffuViewObservationEncoder
 from encoders.diffuview.qformer import FiLMQFormer

@@ -68,8 +68,8 @@ def make_dp_agent(cfg: DPConfig, obs_spec_or_shapes, action_dim: int,
     """Build a Diffusion Policy and its loss; ``obs_spec_or_shapes`` gives ``pixels`` ``(H, W, 3)`` or
     ``(V, H, W, 3)`` and ``agent_pos`` ``(S,)``. Fit normalisers with ``policy.fit_normalizers(demos)``."""
     from agents.losses.diffusion_loss import DiffusionLoss
-    from agents.normalizer import MinMaxNormalizer
     from agents.unet_diffusion import make_unet_diffusion_policy
+    from common.normalizer import MinMaxNormalizer
     from encoders.clock import clock_keys
     from encoders.image import ImageEncoder
     from encoders.observation import ObservationEncoder

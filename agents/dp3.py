@@ -5,7 +5,7 @@ Build from the parts without editing the framework, e.g. a DP3 variant with a bi
     from agents.diffusion_policy import DiffusionPolicy
     from agents.losses.diffusion_loss import DiffusionLoss
     from agents.networks.conditional_unet1d import ConditionalUnet1D
-    from agents.normalizer import MinMaxNormalizer
+    from common.normalizer import MinMaxNormalizer
     from encoders.clock import ClockEncoder, clock_keys
     from encoders.observation import ObservationEncoder
     from encoders.point_cloud import PointCloudEncoder
@@ -123,8 +123,8 @@ def make_dp3_agent(cfg: DP3Config, obs_spec_or_shapes, action_dim: int,
     ``{"point_cloud": (N, 3 or 6), "agent_pos": (S,)}``; ``batch_dims``: env batch dims to drop from the spec.
     Fit the normalisers afterwards: ``policy.fit_normalizers(demos)``."""
     from agents.losses.diffusion_loss import DiffusionLoss
-    from agents.normalizer import MinMaxNormalizer
     from agents.unet_diffusion import make_unet_diffusion_policy
+    from common.normalizer import MinMaxNormalizer
     from encoders.clock import clock_keys
     from encoders.observation import ObservationEncoder
     from encoders.point_cloud import PointCloudEncoder

@@ -137,8 +137,8 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
     from agents.losses.composite import AuxiliaryLoss
     from agents.losses.diffusion_loss import DiffusionLoss
     from agents.losses.dp4_loss import DP4Loss
-    from agents.normalizer import MinMaxNormalizer
     from agents.unet_diffusion import make_unet_diffusion_policy
+    from common.normalizer import MinMaxNormalizer
     from encoders.clock import clock_keys
     from encoders.dp4_observation import DP4ObservationEncoder, GlobalVoxelEncoder
     from encoders.point_cloud import PointCloudEncoder

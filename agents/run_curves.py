@@ -50,7 +50,7 @@ def save_run_curves(run_dir: str | Path, evals: Sequence[Mapping[str, Any]], tit
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.figures import save_figure
+    from common.figures import save_figure
 
     run_dir = Path(run_dir)
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(6.0, 5.2), dpi=110, sharex=True,

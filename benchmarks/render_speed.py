@@ -20,7 +20,7 @@ import time
 
 import torch
 
-from envs.camera_geometry import intrinsics_from_fovy, look_at
+from common.camera_geometry import intrinsics_from_fovy, look_at
 from world_models._reference import render_gaussians_dense
 from world_models.gaussian_renderer import HAS_GSPLAT, project_gaussians, render_gaussians
 from world_models.gaussians import random_gaussians

@@ -1,7 +1,7 @@
 """PEP 562 lazy exports: a package's public names load their submodule on first use, not at ``import package``.
 
-Used by ``envs`` and ``world_models`` so that light submodules (camera maths, the renderer) import without MuJoCo,
-the simulators or TorchRL, e.g. on a bare GPU machine (``scripts/device_check.sh``).
+Used by ``envs``, ``world_models`` and ``agents`` so that light submodules (cameras, the renderer) import without
+MuJoCo, the simulators or TorchRL, e.g. on a bare GPU machine (``scripts/device_check.sh``).
 """
 
 from __future__ import annotations

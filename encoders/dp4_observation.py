@@ -22,7 +22,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
-from agents.normalizer import MinMaxNormalizer
+from common.normalizer import MinMaxNormalizer
 from encoders.observation import ObservationEncoder
 from encoders.voxel_encoder import VoxelEncoder
 

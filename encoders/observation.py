@@ -14,7 +14,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from agents.normalizer import MinMaxNormalizer
+from common.normalizer import MinMaxNormalizer
 
 
 class ObservationEncoder(TensorDictModuleBase):

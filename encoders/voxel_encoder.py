@@ -1,7 +1,7 @@
 """DP4's 3D global encoder: voxelise the cropped point cloud, a small 3D UNet, trilinear feature sampling.
 
 Axis order (the one thing to get right): grids and feature volumes are ``[B, C, D, H, W]`` with
-**D = z, H = y, W = x** (``envs.transforms.voxel.voxelize``'s layout). ``F.grid_sample`` on a 5-D input reads the
+**D = z, H = y, W = x** (``common.voxel.voxelize``'s layout). ``F.grid_sample`` on a 5-D input reads the
 last dim of its sampling grid as ``(x, y, z)`` indexing ``(W, H, D)``, so world points normalised per axis to
 ``[-1, 1]`` over the workspace box are passed **in xyz order, unpermuted**. With ``align_corners=False`` the
 normalised coordinate ``2 (p - box_min) / (box_max - box_min) - 1`` lands voxel ``i``'s centre
@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from envs.transforms.voxel import voxelize
+from common.voxel import voxelize
 
 
 def _group_norm(channels: int) -> nn.GroupNorm:

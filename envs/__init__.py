@@ -4,8 +4,8 @@
     env = make_env("adroit/door", image_size=(84, 84), num_points=512)
     td = env.rollout(10)
 
-See docs/envs.md. The names above load on first use (PEP 562), so ``import envs.camera_geometry`` (pure torch and
-numpy camera maths, which the renderer needs) does not import MuJoCo, the simulators or TorchRL.
+See docs/envs.md. The names above load on first use (PEP 562), so a light submodule (``import envs.cameras``,
+``import envs.window_sampler``) does not import MuJoCo, the simulators or TorchRL.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
-from envs.lazy_exports import lazy_exports
+from common.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "CameraSpec": "envs.cameras",

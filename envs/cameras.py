@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from envs.camera_geometry import look_at, orbit_pose
+from common.camera_geometry import look_at, orbit_pose
 
 
 @dataclasses.dataclass

@@ -8,7 +8,7 @@ and depth together, then converts the reversed-Z buffer to metric z-depth exactl
 Transparent geoms (e.g. the Adroit pen, alpha 0.6, and its target, alpha 0.3) write no depth in a normal pass, so
 for scenes that contain visible transparent geoms a second, depth-only pass renders them opaque.
 
-Poses are camera-to-world 4x4 in the OpenCV frame (see ``envs/camera_geometry.py``). Any pose can be rendered:
+Poses are camera-to-world 4x4 in the OpenCV frame (see ``common/camera_geometry.py``). Any pose can be rendered:
 the GL camera of the scene is overwritten with it after ``mjv_updateScene``, so the image and the returned
 matrices always agree.
 """
@@ -22,7 +22,7 @@ import weakref
 import mujoco
 import numpy as np
 
-from envs.camera_geometry import intrinsics_from_fovy, mujoco_camera_to_world
+from common.camera_geometry import intrinsics_from_fovy, mujoco_camera_to_world
 
 _OPEN_RENDERERS: weakref.WeakSet = weakref.WeakSet()
 _exit_hook_registered = False

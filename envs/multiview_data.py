@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from common.camera_geometry import look_at
 from envs.cache_files import (
     METADATA_FILE,  # noqa: F401 - re-exported: envs.multiview_data.METADATA_FILE
     STORAGE_DIR,
@@ -51,7 +52,6 @@ from envs.cache_files import (
     temp_folder_for,
     tensors_sha256,
 )
-from envs.camera_geometry import look_at
 from envs.cameras import CameraSpec, resolve_pose
 from envs.demos import DemoDataset, collect_demos, demo_cache_dir
 from envs.tasks import get_task

@@ -49,7 +49,7 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.figures import save_figure
+    from common.figures import save_figure
 
     tasks = sorted({r["task"] for r in runs})
     labels = sorted({r["label"] for r in runs})

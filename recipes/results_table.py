@@ -31,7 +31,7 @@ def plot_groups(result: dict, path: str | Path) -> Path:
     import matplotlib.pyplot as plt
     import numpy as np
 
-    from envs.figures import save_figure
+    from common.figures import save_figure
 
     groups = result["groups"]
     factor, unit = metric_scale(result["metric"])

@@ -165,7 +165,7 @@ def plot(groups: list[dict], angles, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.figures import save_figure
+    from common.figures import save_figure
 
     tasks = list(dict.fromkeys(g["task"] for g in groups))
     agents = list(dict.fromkeys(g["agent"] for g in groups))

@@ -5,7 +5,7 @@
 #   bash scripts/device_check.sh                # there (carry .whl), from the repository root
 #
 # The GPU image has torch with CUDA, pytest, numpy, jaxtyping, rich and ninja, but not tensordict or gsplat; the
-# renderer imports only torch, tensordict and envs.camera_geometry (envs and world_models load their heavy parts
+# renderer imports only torch, tensordict and common.camera_geometry (envs and world_models load their heavy parts
 # lazily), so these few wheels are enough. gsplat 1.5.3 is pure Python and JIT-compiles its CUDA kernels on first
 # use (nvcc is there; expect minutes). Results land in $OUT (the device tool's output folder) when it is set.
 set -uo pipefail

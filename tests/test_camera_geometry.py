@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from envs import get_sim, make_env
-from envs.camera_geometry import (
+from common.camera_geometry import (
     backproject_depth,
     intrinsics_from_fovy,
     invert_pose,
     look_at,
     project_points,
 )
+from envs import get_sim, make_env
 from envs.mujoco_renderer import MujocoRGBDRenderer
 
 torch.set_num_threads(1)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+from common.camera_geometry import backproject_depth
 from envs import CameraSpec, make_env
-from envs.camera_geometry import backproject_depth
 
 torch.set_num_threads(1)
 

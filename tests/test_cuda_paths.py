@@ -9,7 +9,7 @@ on aggregate errors, with the torch path's ``alpha_max`` set to gsplat's hard-co
 import pytest
 import torch
 
-from envs.camera_geometry import intrinsics_from_fovy, look_at
+from common.camera_geometry import intrinsics_from_fovy, look_at
 from world_models.gaussian_renderer import HAS_GSPLAT, render_gaussians
 from world_models.gaussians import random_gaussians
 

@@ -8,7 +8,7 @@ from torch import nn
 from agents.diffusion_policy import DiffusionPolicy
 from agents.dp import DPConfig, make_dp_agent
 from agents.dp3 import DP3Config, make_dp3_agent
-from agents.normalizer import MinMaxNormalizer
+from common.normalizer import MinMaxNormalizer
 from encoders.observation import ObservationEncoder
 from encoders.state import StateEncoder
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 import torch
 
+from common.camera_geometry import intrinsics_from_fovy, look_at
 from encoders.diffuview.geometry import (
     plucker_rays,
     project_depth_to_camera,
@@ -12,7 +13,6 @@ from encoders.diffuview.geometry import (
     warp_rgbd,
     warp_sources,
 )
-from envs.camera_geometry import intrinsics_from_fovy, look_at
 
 torch.set_num_threads(1)
 H, W = 24, 32

@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from agents.normalizer import MinMaxNormalizer
+from common.normalizer import MinMaxNormalizer
 from encoders.clock import ClockEncoder
 from encoders.image import ImageEncoder
 from encoders.observation import ObservationEncoder

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from envs.camera_geometry import intrinsics_from_fovy, look_at
+from common.camera_geometry import intrinsics_from_fovy, look_at
 from world_models._reference import render_gaussians_dense
 from world_models.gaussian_renderer import EPS2D, render_gaussians
 from world_models.gaussians import Gaussians, random_gaussians

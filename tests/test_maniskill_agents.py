@@ -44,8 +44,8 @@ def _splat_observed_cloud(obs: dict) -> dict:
 @pytest.mark.slow
 def test_dp4_trains_evaluates_and_renders_on_maniskill(tmp_path, rl4d_cache):
     from agents import load_policy
+    from common.camera_geometry import backproject_depth
     from envs import make_env
-    from envs.camera_geometry import backproject_depth
     from recipes import dp4
 
     run_dir = tmp_path / "run"

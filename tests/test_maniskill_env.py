@@ -20,8 +20,8 @@ pytest.importorskip("mani_skill", reason="ManiSkill is not installed (scripts/in
 
 from torchrl.envs.utils import check_env_specs
 
+from common.camera_geometry import backproject_depth, orbit_pose, project_points
 from envs import CameraSpec, get_sim, get_task, make_env
-from envs.camera_geometry import backproject_depth, orbit_pose, project_points
 from envs.tasks import TaskUnavailableError, UnknownTaskError
 
 torch.set_num_threads(1)

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
+from common.camera_geometry import backproject_depth, project_points
 from envs import CameraSpec, get_task, make_env
-from envs.camera_geometry import backproject_depth, project_points
 from envs.demos import collect_demos
 from envs.multiview_data import (
     CameraRanges,

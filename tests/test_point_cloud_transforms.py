@@ -7,8 +7,9 @@ import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 
-from envs.camera_geometry import intrinsics_from_fovy, look_at
-from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample, farthest_point_sample, voxelize
+from common.camera_geometry import intrinsics_from_fovy, look_at
+from common.voxel import voxelize
+from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample, farthest_point_sample
 from envs.transforms.fps import fps_indices_torch
 
 torch.set_num_threads(1)
@@ -102,7 +103,7 @@ def test_voxelize_axis_order_and_grid_sample():
 
 @pytest.mark.parametrize("backend", ["fpsample", "torch"])
 def test_fused_point_cloud_matches_chain_on_synthetic_views(backend):
-    from envs.camera_geometry import transform_points
+    from common.camera_geometry import transform_points
     from envs.transforms import FusedPointCloud
     from envs.transforms.fused import rigid_transform
 

@@ -8,9 +8,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from common.camera_geometry import backproject_depth, intrinsics_from_fovy, look_at
 from encoders.point_cloud import PointCloudEncoder
 from encoders.voxel_encoder import VoxelEncoder
-from envs.camera_geometry import backproject_depth, intrinsics_from_fovy, look_at
 from world_models.deformation import DeformationMLP
 from world_models.dgwm_loss import DynamicGaussianWorldModelLoss
 from world_models.gaussian_regressor import GaussianRegressor
@@ -39,7 +39,7 @@ def _synthetic_transition(size=64, num_points=512):
     e = torch.tensor(look_at([0.0, -0.8, 0.6], [0.0, 0.0, 0.05]))
 
     def observe(shift):
-        from envs.camera_geometry import camera_rays
+        from common.camera_geometry import camera_rays
 
         rays = camera_rays(k, size, size) @ e[:3, :3].T  # world directions with unit camera z
         origin = e[:3, 3]

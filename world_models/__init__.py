@@ -7,7 +7,7 @@ tensordict, not TorchRL (which the loss module imports), so the renderer can be 
 
 from __future__ import annotations
 
-from envs.lazy_exports import lazy_exports
+from common.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "DeformationMLP": "world_models.deformation",

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from envs.camera_geometry import pixel_grid
+from common.camera_geometry import pixel_grid
 from world_models.gaussian_renderer import (
     ALPHA_THRESHOLD,
     EPS2D,

@@ -33,7 +33,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.objectives import LossModule
 
-from envs.camera_geometry import backproject_depth
+from common.camera_geometry import backproject_depth
 from world_models.deformation import DeformationMLP
 from world_models.gaussian_regressor import GaussianRegressor
 from world_models.gaussian_renderer import render_gaussians

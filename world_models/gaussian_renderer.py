@@ -48,7 +48,7 @@ import math
 
 import torch
 
-from envs.camera_geometry import invert_pose
+from common.camera_geometry import invert_pose
 from world_models.gaussians import Gaussians, covariance_from_scale_rotation
 
 ALPHA_THRESHOLD = 1.0 / 255.0

@@ -44,7 +44,7 @@ def save_preview_figure(samples: Sequence[Mapping[str, np.ndarray]], columns: Se
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.figures import save_figure
+    from common.figures import save_figure
 
     rows, cols, dpi = len(samples), len(columns), 100
     inch = max(tile_px, 128) / dpi

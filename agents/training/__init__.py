@@ -8,7 +8,7 @@ the arguments are parsed, so ``--help`` and a bad flag answer without importing 
 
 from __future__ import annotations
 
-from envs.lazy_exports import lazy_exports
+from common.lazy_exports import lazy_exports
 
 _EXPORTS = {
     "StepSeededBatches": "agents.training.batches",

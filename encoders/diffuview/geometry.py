@@ -2,7 +2,7 @@
 
 Convention (docs/CONVENTIONS.md): intrinsics are pixel-unit 3x3 with pixel ``(i, j)`` centred at
 ``(u, v) = (j + .5, i + .5)``; extrinsics are camera-to-world 4x4 in the OpenCV frame; depth is metric z-depth with
-``0`` = invalid. All camera math comes from :mod:`envs.camera_geometry`; this module only adds what DiffuView needs.
+``0`` = invalid. All camera math comes from :mod:`common.camera_geometry`; this module only adds what DiffuView needs.
 
 * **Plücker rays** (``plucker_rays``): for each pixel centre, ``d = normalize(R K^-1 [u, v, 1])`` and
   ``m = o x d`` with ``(R, o)`` the camera-to-*reference* rotation and centre. Poses are expressed relative to a
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import torch
 
-from envs.camera_geometry import backproject_depth, camera_rays, invert_pose
+from common.camera_geometry import backproject_depth, camera_rays, invert_pose
 
 
 def scale_intrinsics(
@@ -88,7 +88,7 @@ def project_depth_to_camera(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Where each source pixel lands in the target camera: ``uv [..., H, W, 2]`` (continuous) and z ``[..., H, W]``.
 
-    Back-projects with ``envs.camera_geometry.backproject_depth`` in the source camera frame, then applies the
+    Back-projects with ``common.camera_geometry.backproject_depth`` in the source camera frame, then applies the
     source-to-target transform ``T_t^-1 T_s`` with an einsum: ``camera_geometry.transform_points`` (and so
     ``project_points``) mis-broadcast when there are batch dims (reported to the lead), so they are not used here.
     """

@@ -12,7 +12,7 @@ import math
 import numpy as np
 import torch
 
-from envs.camera_geometry import camera_rays, intrinsics_from_fovy, look_at
+from common.camera_geometry import camera_rays, intrinsics_from_fovy, look_at
 
 
 def synthetic_multiview_batch(

@@ -1,11 +1,9 @@
-"""TorchRL transforms: point-cloud processing (depth -> cloud -> crop -> FPS), a voxel-grid helper, and ending
-episodes at success."""
+"""TorchRL transforms: point-cloud processing (depth -> cloud -> crop -> FPS) and ending episodes at success."""
 
-from envs.transforms.fused import FusedPointCloud
 from envs.transforms.fps import FarthestPointSample, farthest_point_sample, fps_indices_torch
+from envs.transforms.fused import FusedPointCloud
 from envs.transforms.point_cloud import CropPointCloud, DepthToPointCloud
 from envs.transforms.terminate_on_success import TerminateOnSuccess
-from envs.transforms.voxel import voxelize
 
 __all__ = [
     "CropPointCloud",
@@ -15,5 +13,4 @@ __all__ = [
     "TerminateOnSuccess",
     "farthest_point_sample",
     "fps_indices_torch",
-    "voxelize",
 ]

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from envs.camera_geometry import camera_rays
+from common.camera_geometry import camera_rays
 from envs.transforms.fps import BACKENDS, farthest_point_sample, fps_indices_fpsample
 
 

@@ -21,7 +21,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from envs.camera_geometry import backproject_depth
+from common.camera_geometry import backproject_depth
 
 
 class ObservationStepTransform(Transform):
