@@ -40,9 +40,10 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
+from agents.agent_parts import AgentParts
 from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
 from agents.dp3 import policy_and_loss_parts
-from agents.imitation import AgentParts, ImitationConfig
+from agents.imitation import ImitationConfig
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
 from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet

@@ -14,8 +14,8 @@ from agents.registry import AgentSpec
 from agents.unet_diffusion import check_unet_diffusion_config
 
 if TYPE_CHECKING:  # the builder imports the networks: DPConfig (and a recipe's --help) stays torch-free
+    from agents.agent_parts import AgentParts
     from agents.diffusion_policy import DiffusionPolicy
-    from agents.imitation import AgentParts
     from agents.losses.diffusion_loss import DiffusionLoss
 
 

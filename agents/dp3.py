@@ -33,8 +33,8 @@ from agents.registry import AgentSpec
 from agents.unet_diffusion import check_unet_diffusion_config
 
 if TYPE_CHECKING:  # the builders import the networks: DP3Config (and a recipe's --help) stays torch-free
+    from agents.agent_parts import AgentParts
     from agents.diffusion_policy import DiffusionPolicy
-    from agents.imitation import AgentParts
     from agents.losses.diffusion_loss import DiffusionLoss
 
 
@@ -163,7 +163,7 @@ DATA_KEYS = ("agent_pos", "point_cloud")
 
 def policy_and_loss_parts(policy, loss) -> AgentParts:
     """``AgentParts`` of an agent without auxiliary losses: the sampler reads exactly the policy's inputs."""
-    from agents.imitation import AgentParts
+    from agents.agent_parts import AgentParts
 
     return AgentParts(policy, loss, sampler_keys=policy.obs_encoder.obs_keys)
 

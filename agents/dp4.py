@@ -24,8 +24,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from agents.agent_parts import AgentParts
 from agents.dp3 import DP3Config, obs_shapes, state_encoders
-from agents.imitation import AgentParts, ImitationConfig
+from agents.imitation import ImitationConfig
 from agents.registry import AgentSpec
 
 if TYPE_CHECKING:  # the builders import the networks: DP4Config (and a recipe's --help) stays torch-free

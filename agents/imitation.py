@@ -26,15 +26,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from agents.agent_parts import AgentParts
 from agents.training.config import ExperimentConfig
 from agents.training.run_dir import claim_run_dir
 
 if TYPE_CHECKING:  # imported where a run starts: the configs (and a recipe's --help) stay torch-free
     import torch
-    from torch import nn
 
 __all__ = [
-    "AgentParts", "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
+    "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
     "run_imitation",
 ]
 
@@ -99,29 +99,6 @@ class ImitationConfig(ExperimentConfig):
     data: DataConfig = field(default_factory=DataConfig)
 
 
-@dataclass
-class AgentParts:
-    """What a recipe's ``build_agent`` returns.
-
-    Attributes:
-        policy: the module trained and evaluated (a ``DiffusionPolicy`` or anything with ``predict_action``,
-            ``obs_encoder.obs_keys``, ``n_obs_steps``, ``n_action_steps``, ``horizon`` and ``fit_normalizers``).
-        loss: the ``LossModule`` the trainer minimises (diffusion loss, or a ``CompositeLoss`` with auxiliaries).
-        sampler_keys: observation keys the loss reads from ``("obs", key)`` (policy keys plus world-model keys).
-        next_obs_keys: keys needed at ``("next_obs", key)`` (empty when no world model is trained).
-        after_training: optional hook ``(run_dir, policy, loss, sampler) -> None`` (e.g. render preview PNGs).
-        on_evaluation: optional hook ``(run_dir, policy, loss, sampler, step=step) -> None`` run after every
-            evaluation (e.g. DP4's world-model preview at that step).
-    """
-
-    policy: nn.Module
-    loss: nn.Module
-    sampler_keys: Sequence[str]
-    next_obs_keys: Sequence[str] = ()
-    after_training: Callable[..., None] | None = None
-    on_evaluation: Callable[..., None] | None = None
-
-
 def qualify_task(task: str, suite: str) -> str:
     """``"door"`` -> ``"adroit/door"`` for recipes that take a bare task name; qualified names pass through."""
     return task if "/" in task else f"{suite}/{task}"
@@ -155,9 +132,9 @@ def _env_observations(keys: Sequence[str], with_pixels: bool) -> tuple[str, ...]
 
 def env_kwargs(cfg: ImitationConfig, observations: Sequence[str]) -> dict[str, Any]:
     """``make_env`` keyword arguments for a run's data settings and the given observation keys."""
-    kwargs: dict[str, Any] = dict(
-        image_size=cfg.data.image_size, num_points=cfg.data.num_points, observations=tuple(observations)
-    )
+    kwargs: dict[str, Any] = {
+        "image_size": cfg.data.image_size, "num_points": cfg.data.num_points, "observations": tuple(observations),
+    }
     if cfg.data.cameras is not None:
         kwargs["cameras"] = list(cfg.data.cameras) if len(cfg.data.cameras) > 1 else cfg.data.cameras[0]
     return kwargs

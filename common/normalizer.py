@@ -51,7 +51,7 @@ class MinMaxNormalizer(nn.Module):
     def fit(self, data: Mapping) -> MinMaxNormalizer:
         """Fit every key from ``data[key]`` ``[..., >=D]`` (all leading axes are samples); returns self."""
         for key, d in self.dims.items():
-            if key not in data.keys():
+            if key not in data.keys():  # noqa: SIM118 (keys() view: one membership rule for a dict and a TensorDict)
                 raise KeyError(f"cannot fit normaliser: {key!r} missing from the data (has {list(data.keys())})")
             x = torch.as_tensor(data[key])
             if x.shape[-1] < d:
