@@ -69,8 +69,8 @@ class TrainConfig:
     (``cosine`` decays to 0 at the last step, as DP/DP3 do with diffusers' scheduler; ``constant`` stays flat).
 
     EMA (kept for evaluation): decay at step k is ``1 - (1 + k / ema_inv_gamma) ** -ema_power`` clipped to
-    ``[ema_min_decay, ema_max_decay]`` - Diffusion Policy's / DP3's schedule with power 0.75 and max 0.9999, so the
-    average follows the raw weights closely early on and slowly later.
+    ``[ema_min_decay, ema_max_decay]`` (0 at k = 0: the first update copies the weights) - Diffusion Policy's / DP3's
+    schedule with power 0.75 and max 0.9999, so the average follows the raw weights closely early on and slowly later.
     """
 
     steps: int | None = 3000
