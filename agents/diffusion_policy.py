@@ -17,15 +17,17 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from tensordict import TensorDictBase
 from torch import nn
 
-from agents.unet_diffusion import PREDICTION_TYPES
+from agents.diffusion_config import check_diffusion_settings
 from common.normalizer import MinMaxNormalizer
 from encoders.observation import ObservationEncoder
 
 
 class DiffusionPolicy(nn.Module):
     """Args:
-        obs_encoder: :class:`ObservationEncoder` producing the ``[B, To*D]`` condition.
-        noise_net: ``(sample [B, Tp, A], timestep [B], cond [B, To*D]) -> [B, Tp, A]`` (e.g. ``ConditionalUnet1D``).
+        obs_encoder: :class:`ObservationEncoder` producing the ``[B, To*D]`` condition, or an encoder with the same
+            interface whose condition is a TensorDict ``[B]`` (DiffuView's tokens).
+        noise_net: ``(sample [B, Tp, A], timestep [B], cond) -> [B, Tp, A]`` for the encoder's condition (e.g.
+            ``ConditionalUnet1D`` for ``[B, To*D]``).
         action_dim, horizon (Tp), n_obs_steps (To), n_action_steps (Ta): the timeline (see ``receding_horizon``).
         num_train_timesteps, num_inference_steps, prediction_type, beta_schedule, clip_sample: diffusion settings.
         action_key: the action key in batches and in the normaliser.
@@ -47,17 +49,8 @@ class DiffusionPolicy(nn.Module):
         action_key: str = "action",
     ):
         super().__init__()
-        if prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
-        if not 1 <= num_inference_steps <= num_train_timesteps:
-            raise ValueError(
-                f"need 1 <= num_inference_steps ({num_inference_steps}) <= num_train_timesteps ({num_train_timesteps})"
-            )
-        if not (1 <= n_obs_steps <= horizon and 1 <= n_action_steps and n_obs_steps - 1 + n_action_steps <= horizon):
-            raise ValueError(
-                f"need 1 <= n_obs_steps <= horizon and n_obs_steps - 1 + n_action_steps <= horizon; got "
-                f"To={n_obs_steps}, Ta={n_action_steps}, Tp={horizon}"
-            )
+        check_diffusion_settings(horizon, n_obs_steps, n_action_steps, num_train_timesteps, num_inference_steps,
+                                 prediction_type, beta_schedule)
         if obs_encoder.n_obs_steps != n_obs_steps:
             raise ValueError(f"obs_encoder uses {obs_encoder.n_obs_steps} obs steps, the policy {n_obs_steps}")
         if hasattr(noise_net, "check_horizon"):
@@ -72,10 +65,8 @@ class DiffusionPolicy(nn.Module):
         self.num_inference_steps = num_inference_steps
         self.prediction_type = prediction_type
         self.action_key = action_key
-        sched = dict(
-            num_train_timesteps=num_train_timesteps, beta_schedule=beta_schedule, clip_sample=clip_sample,
-            prediction_type=prediction_type,
-        )
+        sched = {"num_train_timesteps": num_train_timesteps, "beta_schedule": beta_schedule,
+                 "clip_sample": clip_sample, "prediction_type": prediction_type}
         self.train_scheduler = DDPMScheduler(**sched, variance_type="fixed_small")
         self.sample_scheduler = DDIMScheduler(**sched, set_alpha_to_one=True, steps_offset=0)
 
@@ -88,7 +79,7 @@ class DiffusionPolicy(nn.Module):
         a zero action) count for the observations but not for the actions.
         """
         actions = data[self.action_key]
-        terminal = data["is_terminal_obs"] if "is_terminal_obs" in data.keys() else None
+        terminal = data["is_terminal_obs"] if "is_terminal_obs" in data.keys() else None  # noqa: SIM118 (TensorDict)
         if terminal is not None:
             actions = actions[~torch.as_tensor(terminal).reshape(actions.shape[0], -1).any(-1)]
         self.action_normalizer.fit({self.action_key: actions})
@@ -102,14 +93,17 @@ class DiffusionPolicy(nn.Module):
         return self.action_normalizer.unnormalize(self.action_key, action)
 
     # --- encoding and sampling -----------------------------------------------------------------------------------
-    def encode(self, obs: TensorDictBase | Mapping) -> torch.Tensor:
-        """``{key: [B, To, ...]}`` (or a td with ``("obs", key)``) -> condition ``[B, D]``."""
-        if isinstance(obs, TensorDictBase) and "obs" in obs.keys():
+    def encode(self, obs: TensorDictBase | Mapping) -> torch.Tensor | TensorDictBase:
+        """``{key: [B, To, ...]}`` (or a td with ``("obs", key)``) -> condition ``[B, D]`` (or the encoder's
+        TensorDict ``[B]``)."""
+        if isinstance(obs, TensorDictBase) and "obs" in obs.keys():  # noqa: SIM118 (TensorDict)
             obs = obs.get("obs")
         return self.obs_encoder.encode({k: obs[k] for k in self.obs_encoder.obs_keys})
 
-    def sample(self, condition: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        """DDIM-sample normalised action chunks ``[B, Tp, A]`` for a fixed condition ``[B, To*D]``."""
+    def sample(self, condition: torch.Tensor | TensorDictBase, generator: torch.Generator | None = None
+               ) -> torch.Tensor:
+        """DDIM-sample normalised action chunks ``[B, Tp, A]`` for a fixed condition ``[B, To*D]`` (or a TensorDict
+        ``[B]`` with a device and one dtype)."""
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(self.num_inference_steps)
         x = torch.randn(

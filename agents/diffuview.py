@@ -7,23 +7,17 @@ Wiring (one policy step, ``To`` frames of ONE deployed camera)::
         multi-scale up-block features (optionally pooled to <= feature_pool per side)
         --FiLMQFormer (FiLM from the instruction embedding)--> [B, To, K, D]
     ("obs", agent_pos) [B, To, S] --min-max--> MLP --> one more token per frame               [B, To, 1, D]
-    condition = concat(flatten(tokens [B, To, K+1, D]), instruction_emb [text_dim])
-        --DiffusionPolicy(noise_net=MoETransformerNoiseNet via FlatConditionMoENet)--> action chunk [B, Tp, A]
+    condition = TensorDict [B]: tokens [B, To, K+1, D], instruction [B, text_dim]
+        --DiffusionPolicy(noise_net=MoETransformerNoiseNet via TokenConditionMoENet)--> action chunk [B, Tp, A]
 
-The instruction embedding (MiniLM by default; the paper uses CLIP's EoT token, not available offline) is computed
-ONCE when the agent is built, from ``env.instruction`` / the task's instruction, and stored as a buffer of the
-condition encoder: it travels with the checkpoint, so evaluating or restoring a policy needs no text model.
-
-Why a condition encoder of our own (:class:`DiffuViewConditionEncoder`) instead of ``encoders.observation.
-ObservationEncoder``: that one encodes each observation key separately and concatenates per-key features, while
-DiffuView must see pixels, depth and both camera matrices *together* (the UNet conditions on RGB-D + Plücker rays)
-and must inject the instruction before the tokens exist (FiLM inside the Q-Former). It keeps the interface that
-``DiffusionPolicy``, ``DiffusionLoss``, ``RecedingHorizonPolicy`` and ``run_imitation`` rely on: ``obs_keys``,
-``n_obs_steps``, ``normalizer`` (with ``fit``), ``out_dim`` and ``encode(obs) -> condition [B, out_dim]``.
+The encoder is :class:`encoders.diffuview.observation.DiffuViewObservationEncoder`. The instruction embedding
+(MiniLM by default; the paper uses CLIP's EoT token, not available offline) is computed ONCE when the agent is
+built, from ``env.instruction`` / the task's instruction, and stored as a buffer of the encoder: it travels with
+the checkpoint, so evaluating or restoring a policy needs no text model.
 
 Loss: ``CompositeLoss(DiffusionLoss(policy), [AuxiliaryLoss(MoEBalanceLoss(net), moe_balance_weight)])`` -> the
-trainer sums ``loss_diffusion`` and ``loss_moe_balance`` (Switch-style balance, 1 = balanced, read from the noise
-network's ``last_aux`` of the forward pass the diffusion loss just ran).
+trainer sums ``loss_diffusion`` and ``loss_moe_balance`` (``agents.losses.moe_balance``: Switch-style balance,
+1 = balanced, read from the noise network's ``last_aux`` of the forward pass the diffusion loss just ran).
 """
 
 from __future__ import annotations
@@ -36,30 +30,26 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import torch
-import torch.nn.functional as F
-from tensordict import TensorDict, TensorDictBase
-from torch import nn
 
 from agents.agent_parts import AgentParts
-from agents.diffusion_policy import PREDICTION_TYPES, DiffusionPolicy
+from agents.diffusion_config import DiffusionConfig
+from agents.diffusion_policy import DiffusionPolicy
 from agents.dp3 import policy_and_loss_parts
 from agents.imitation import ImitationConfig
 from agents.losses.composite import AuxiliaryLoss, CompositeLoss
 from agents.losses.diffusion_loss import DiffusionLoss
-from agents.networks.moe_transformer import FlatConditionMoENet, MoETransformerConfig, MoETransformerNoiseNet
+from agents.losses.moe_balance import MoEBalanceLoss
+from agents.networks.moe_transformer import MoETransformerConfig, MoETransformerNoiseNet, TokenConditionMoENet
 from agents.registry import AgentSpec
 from agents.training.user_errors import MissingInputError
-from common.normalizer import MinMaxNormalizer
-from encoders.diffuview.model_config import MultiViewModelConfig, clip_depth
-from encoders.diffuview.observation import DiffuViewObservationEncoder
+from encoders.diffuview.model_config import MultiViewModelConfig
+from encoders.diffuview.observation import CAMERA_KEYS, DiffuViewObservationEncoder
 from encoders.diffuview.qformer import FiLMQFormer
 from encoders.diffuview.unet_encoder import DiffuViewUNetEncoder
 
 __all__ = [
     "PRETRAIN_AGENT",
-    "DiffuViewConditionEncoder",
     "DiffuViewConfig",
-    "MoEBalanceLoss",
     "instruction_embedding",
     "load_pretrained_backbone",
     "make_diffuview_agent",
@@ -70,13 +60,13 @@ log = logging.getLogger(__name__)
 
 PRETRAIN_AGENT = "diffuview_pretrain"
 """agent name of stage-1 runs (``recipes/diffuview_pretrain.py``); checked when loading their weights."""
-CAMERA_KEYS = ("pixels", "depth", "intrinsics", "extrinsics")
 TEXT_ENCODERS = ("minilm", "hash")
 
 
 @dataclass
-class DiffuViewConfig:
-    """DiffuView policy settings. ``paper()``: 8 blocks, width 768, To 2, chunk 10, DDIM 10; ``quick()``: CPU.
+class DiffuViewConfig(DiffusionConfig):
+    """DiffuView policy settings: :class:`DiffusionConfig` (chunk of 10) plus the encoder and the MoE head.
+    ``paper()``: 8 blocks, width 768, To 2, chunk 10, DDIM 10; ``quick()``: CPU.
 
     Ablation flags: ``use_plucker`` (must match how the backbone was pretrained), ``use_film`` (Q-Former FiLM),
     ``moe_top_k`` (1 or 2 of ``num_experts``), ``pretrained`` (a stage-1 run dir; None = backbone from scratch,
@@ -84,8 +74,6 @@ class DiffuViewConfig:
     """
 
     horizon: int = 10                     # Tp: chunk of predicted actions
-    n_obs_steps: int = 2                  # To
-    n_action_steps: int = 8               # Ta: executed per chunk
     backbone: MultiViewModelConfig = field(default_factory=MultiViewModelConfig)
     pretrained: str | None = None
     """stage-1 run dir (or checkpoint dir) whose EMA weights initialise the UNet; None = random init."""
@@ -115,27 +103,17 @@ class DiffuViewConfig:
     moe_top_k: int = 2
     causal: bool = True
     moe_balance_weight: float = 0.01
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
-    prediction_type: str = "epsilon"
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True
 
     def __post_init__(self):
+        super().__post_init__()
         if isinstance(self.backbone, Mapping):
             self.backbone = MultiViewModelConfig(**self.backbone)
         if self.backbone.use_plucker != self.use_plucker:
             self.backbone = replace(self.backbone, use_plucker=self.use_plucker)
-        if not (1 <= self.n_obs_steps and 1 <= self.n_action_steps
-                and self.n_obs_steps - 1 + self.n_action_steps <= self.horizon):
-            raise ValueError(f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={self.n_obs_steps}, "
-                             f"Ta={self.n_action_steps}, Tp={self.horizon}")
         if self.moe_top_k not in (1, 2) or self.moe_top_k > self.num_experts:
             raise ValueError(f"moe_top_k must be 1 or 2 (<= num_experts={self.num_experts}), got {self.moe_top_k}")
         if self.text_encoder not in TEXT_ENCODERS:
             raise ValueError(f"text_encoder must be one of {TEXT_ENCODERS}, got {self.text_encoder!r}")
-        if self.prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {self.prediction_type!r}")
         if self.width % self.num_heads:
             raise ValueError(f"width ({self.width}) must be divisible by num_heads ({self.num_heads})")
         if self.qformer_dim % 4 or self.qformer_dim % self.qformer_heads:
@@ -148,8 +126,6 @@ class DiffuViewConfig:
             raise ValueError(f"feature_pool must be >= 1 or None, got {self.feature_pool}")
         if self.moe_balance_weight < 0:
             raise ValueError(f"moe_balance_weight must be >= 0, got {self.moe_balance_weight}")
-        if not 1 <= self.num_inference_steps <= self.num_train_timesteps:
-            raise ValueError("need 1 <= num_inference_steps <= num_train_timesteps")
 
     @classmethod
     def paper(cls, **overrides) -> DiffuViewConfig:
@@ -208,89 +184,12 @@ def load_pretrained_backbone(path: str | Path, expected: MultiViewModelConfig):
     return model
 
 
-# --------------------------------------------------------------------------------------------- condition encoder
+# --------------------------------------------------------------------------------------------- instruction
 def instruction_embedding(instruction: str, kind: str = "minilm") -> torch.Tensor:
     """``[text_dim]`` embedding of one instruction (offline MiniLM, or the test-only hash encoder)."""
     from encoders.diffuview.text import make_text_encoder
 
     return make_text_encoder(kind).encode(instruction)[0]
-
-
-class DiffuViewConditionEncoder(nn.Module):
-    """``encode({pixels, depth, intrinsics, extrinsics[, agent_pos]: [B, To, ...]}) -> [B, out_dim]``.
-
-    ``tokens(obs) -> [B, To, K (+1 with state), D]``; the condition is the flattened tokens followed by the stored
-    instruction embedding (``FlatConditionMoENet`` splits it back). ``pixels`` uint8 ``[B, To, H, W, 3]`` of one
-    camera; depth beyond ``max_depth`` is treated as invalid.
-    """
-
-    def __init__(self, observation: DiffuViewObservationEncoder, n_obs_steps: int, instruction_emb: torch.Tensor,
-                 use_film: bool, state_dim: int | None, max_depth: float, state_key: str = "agent_pos",
-                 feature_pool: int | None = None):
-        super().__init__()
-        self.observation = observation
-        self.feature_pool = feature_pool
-        self.n_obs_steps = n_obs_steps
-        self.use_film = use_film
-        self.max_depth = float(max_depth)
-        self.state_key = state_key
-        self.token_dim = observation.qformer.dim
-        self.register_buffer("instruction_emb", instruction_emb.detach().float().reshape(-1).clone())
-        self.text_dim = int(self.instruction_emb.numel())
-        self.obs_keys = list(CAMERA_KEYS) + ([state_key] if state_dim else [])
-        self.normalizer = MinMaxNormalizer({state_key: state_dim} if state_dim else {})
-        self.state_proj = (nn.Sequential(nn.Linear(state_dim, self.token_dim), nn.SiLU(),
-                                         nn.Linear(self.token_dim, self.token_dim)) if state_dim else None)
-        self.tokens_per_step = observation.qformer.num_queries + (1 if state_dim else 0)
-        self.out_dim = n_obs_steps * self.tokens_per_step * self.token_dim + self.text_dim
-
-    def tokens(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        missing = [k for k in self.obs_keys if k not in obs.keys()]  # noqa: SIM118 (TensorDict has no __contains__)
-        if missing:
-            raise KeyError(f"DiffuView observation needs {self.obs_keys}; missing {missing}")
-        depth = obs["depth"]
-        if depth.dim() != 4 or depth.shape[1] != self.n_obs_steps:
-            raise ValueError(f"depth must be [B, To={self.n_obs_steps}, H, W] (one camera), got {tuple(depth.shape)}")
-        b, to = depth.shape[:2]
-        feats = self.observation.unet_encoder(
-            obs["pixels"].flatten(0, 1), clip_depth(depth, self.max_depth).flatten(0, 1),
-            obs["intrinsics"].float().flatten(0, 1), obs["extrinsics"].float().flatten(0, 1),
-        )
-        if self.feature_pool is not None:
-            p = self.feature_pool
-            feats = [F.adaptive_avg_pool2d(f, (min(p, f.shape[-2]), min(p, f.shape[-1]))) for f in feats]
-        text = self.instruction_emb.unsqueeze(0).expand(b * to, -1) if self.use_film else None
-        tokens = self.observation.qformer(feats, text).unflatten(0, (b, to))
-        if self.state_proj is not None:
-            state = self.normalizer.normalize(self.state_key, obs[self.state_key].float())
-            tokens = torch.cat([tokens, self.state_proj(state).unsqueeze(2)], dim=2)
-        return tokens
-
-    def encode(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        tokens = self.tokens(obs)
-        lang = self.instruction_emb.to(tokens.dtype).unsqueeze(0).expand(tokens.shape[0], -1)
-        return torch.cat([tokens.flatten(1), lang], dim=1)
-
-    def forward(self, obs: TensorDictBase | Mapping) -> torch.Tensor:
-        return self.encode(obs)
-
-
-class MoEBalanceLoss(nn.Module):
-    """``loss_moe_balance``: the noise network's Switch balance term from its last (training) forward pass.
-
-    Runs after ``DiffusionLoss`` in a ``CompositeLoss`` (same batch), which just called the network with
-    gradients, so ``net.last_aux["moe_balance"]`` belongs to this batch and back-propagates into the routers.
-    """
-
-    def __init__(self, net: MoETransformerNoiseNet):
-        super().__init__()
-        self.net = net
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        balance = self.net.last_aux.get("moe_balance")
-        if balance is None:
-            raise RuntimeError("the MoE noise network has not run yet: MoEBalanceLoss must follow DiffusionLoss")
-        return TensorDict({"loss_moe_balance": balance, "moe_balance": balance.detach()}, batch_size=[])
 
 
 # --------------------------------------------------------------------------------------------- builder
@@ -336,16 +235,14 @@ def make_diffuview_agent(cfg: DiffuViewConfig, shapes: Mapping[str, tuple[int, .
     qformer = FiLMQFormer(unet_enc.feature_channels, num_queries=cfg.num_queries, dim=cfg.qformer_dim,
                           num_layers=cfg.qformer_layers, num_heads=cfg.qformer_heads, text_dim=cfg.text_dim,
                           use_film=cfg.use_film)
-    encoder = DiffuViewConditionEncoder(
-        DiffuViewObservationEncoder(unet_enc, qformer), cfg.n_obs_steps, emb, cfg.use_film, state_dim,
-        cfg.backbone.max_depth, cfg.state_key, cfg.feature_pool,
-    )
+    encoder = DiffuViewObservationEncoder(unet_enc, qformer, cfg.n_obs_steps, emb, state_dim, cfg.backbone.max_depth,
+                                          cfg.state_key, cfg.feature_pool)
     net = MoETransformerNoiseNet(MoETransformerConfig(
         action_dim=action_dim, obs_dim=cfg.qformer_dim, lang_dim=cfg.text_dim, horizon=cfg.horizon,
         n_obs_steps=cfg.n_obs_steps, width=cfg.width, depth=cfg.depth, num_heads=cfg.num_heads,
         num_experts=cfg.num_experts, top_k=cfg.moe_top_k, causal=cfg.causal,
     ))
-    head = FlatConditionMoENet(net, n_obs_steps=cfg.n_obs_steps, tokens_per_step=encoder.tokens_per_step, with_lang=True)
+    head = TokenConditionMoENet(net)
     policy = DiffusionPolicy(
         encoder, head, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
         num_train_timesteps=cfg.num_train_timesteps, num_inference_steps=cfg.num_inference_steps,

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from agents.dp3 import obs_shapes, policy_and_loss_parts, state_encoders
 from agents.imitation import ImitationConfig
 from agents.registry import AgentSpec
-from agents.unet_diffusion import check_unet_diffusion_config
+from agents.unet_diffusion import UNetDiffusionConfig
 
 if TYPE_CHECKING:  # the builder imports the networks: DPConfig (and a recipe's --help) stays torch-free
     from agents.agent_parts import AgentParts
@@ -20,35 +20,21 @@ if TYPE_CHECKING:  # the builder imports the networks: DPConfig (and a recipe's 
 
 
 @dataclass
-class DPConfig:
-    """Diffusion Policy settings. ``DPConfig.paper()``: horizon 16, To 2, Ta 8, UNet 512/1024/2048, epsilon
+class DPConfig(UNetDiffusionConfig):
+    """Diffusion Policy settings: the diffusion and UNet fields of :class:`UNetDiffusionConfig` (its defaults are
+    DP's) plus the image encoder. ``DPConfig.paper()``: horizon 16, To 2, Ta 8, UNet 512/1024/2048, epsilon
     prediction; ``DPConfig.quick()``: the simple UNet (128/256/384, one block per level) for CPU runs."""
 
-    horizon: int = 16
-    n_obs_steps: int = 2
-    n_action_steps: int = 8
     image_key: str = "pixels"
     state_key: str = "agent_pos"
     crop_ratio: float = 0.9               # random (train) / centre (eval) crop, as a fraction of H and W
     image_out_dim: int = 64
     image_pool: str = "spatial_softmax"
     state_hidden_dims: tuple[int, ...] = (64, 64)
-    down_dims: tuple[int, ...] = (512, 1024, 2048)
-    diffusion_step_embed_dim: int = 128
-    blocks_per_level: int = 2             # residual blocks per UNet level (1 in DP3's simple_dp3)
-    kernel_size: int = 5
-    n_groups: int = 8
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
-    prediction_type: str = "epsilon"
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True
-    fast_short_conv: bool = True
     clock_key: str | None = None          # e.g. "episode_progress": also condition on the episode clock
 
     def __post_init__(self):
-        self.down_dims = tuple(self.down_dims)
-        check_unet_diffusion_config(self)
+        super().__post_init__()
         if not 0.0 < self.crop_ratio <= 1.0:
             raise ValueError(f"crop_ratio must be in (0, 1], got {self.crop_ratio}")
         if self.image_pool not in ("spatial_softmax", "avg"):

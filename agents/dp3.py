@@ -28,9 +28,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
+from agents.diffusion_config import PredictionType
 from agents.imitation import ImitationConfig
 from agents.registry import AgentSpec
-from agents.unet_diffusion import check_unet_diffusion_config
+from agents.unet_diffusion import UNetDiffusionConfig
 
 if TYPE_CHECKING:  # the builders import the networks: DP3Config (and a recipe's --help) stays torch-free
     from agents.agent_parts import AgentParts
@@ -39,12 +40,13 @@ if TYPE_CHECKING:  # the builders import the networks: DP3Config (and a recipe's
 
 
 @dataclass
-class DP3Config:
-    """DP3 settings. ``DP3Config.paper()`` follows DP3's Adroit config; ``DP3Config.quick()`` its small UNet."""
+class DP3Config(UNetDiffusionConfig):
+    """DP3 settings: :class:`UNetDiffusionConfig` with DP3's timeline (horizon 4, Ta 3) and x0 prediction, plus the
+    point-cloud encoder. ``DP3Config.paper()`` follows DP3's Adroit config; ``DP3Config.quick()`` its small UNet."""
 
     horizon: int = 4                      # Tp: predicted actions per chunk
-    n_obs_steps: int = 2                  # To: observation frames conditioning a chunk
     n_action_steps: int = 3               # Ta: actions executed per chunk
+    prediction_type: PredictionType = "sample"
     point_cloud_key: str = "point_cloud"
     state_key: str = "agent_pos"
     use_pc_color: bool = False            # xyz (3) or xyzrgb (6) into the point encoder
@@ -52,24 +54,12 @@ class DP3Config:
     pc_out_dim: int = 64
     pc_hidden_dims: tuple[int, ...] = (64, 128, 256)
     state_hidden_dims: tuple[int, ...] = (64, 64)
-    down_dims: tuple[int, ...] = (512, 1024, 2048)
-    diffusion_step_embed_dim: int = 128
-    blocks_per_level: int = 2             # residual blocks per UNet level (1 in DP3's simple_dp3)
-    kernel_size: int = 5
-    n_groups: int = 8
-    num_train_timesteps: int = 100
-    num_inference_steps: int = 10
-    prediction_type: str = "sample"
-    beta_schedule: str = "squaredcos_cap_v2"
-    clip_sample: bool = True
-    fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
     sparse_point_backward: bool = True    # same gradients, back-prop only through max-pool winners (point_cloud)
     point_features_key: str | None = None  # retired, must stay None: kept so saved run configs still load
     clock_key: str | None = None          # e.g. "episode_progress": also condition on the episode clock
 
     def __post_init__(self):
-        self.down_dims = tuple(self.down_dims)
-        check_unet_diffusion_config(self)
+        super().__post_init__()
         if self.point_features_key is not None:
             raise ValueError("point_features_key is retired: per-point features are no longer written into the "
                              "batch (DP4's world model computes its own); leave it None")

@@ -1,37 +1,45 @@
-"""The Conv1D-UNet diffusion settings shared by DP, DP3 and DP4: one check of the config fields and one builder.
+"""The Conv1D-UNet diffusion settings shared by DP, DP3 and DP4: one config base and one builder.
 
-The configs (``DPConfig``, ``DP3Config``, ``DP4Config``) keep their own fields (tyro CLIs read their names); they
-share the fields used here: ``horizon``, ``n_obs_steps``, ``n_action_steps``, ``down_dims``, ``n_groups``,
-``diffusion_step_embed_dim``, ``kernel_size``, ``blocks_per_level``, ``fast_short_conv``, ``num_train_timesteps``,
-``num_inference_steps``, ``prediction_type``, ``beta_schedule``, ``clip_sample``.
+``UNetDiffusionConfig`` adds the UNet's fields to :class:`agents.diffusion_config.DiffusionConfig`; ``DPConfig``
+and ``DP3Config`` (and through it ``DP4Config``) inherit both, so each field is declared once and the flags stay
+flat (``--model.down_dims``).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
+
+from agents.diffusion_config import DiffusionConfig
 
 if TYPE_CHECKING:  # the builder imports them: the configs (and a recipe's --help) stay torch-free
     from agents.diffusion_policy import DiffusionPolicy
     from encoders.observation import ObservationEncoder
 
-PREDICTION_TYPES = ("epsilon", "sample")
-"""what the noise net predicts: the noise, or the clean action chunk (x0); ``DiffusionPolicy`` takes either."""
+
+@dataclass
+class UNetDiffusionConfig(DiffusionConfig):
+    """:class:`DiffusionConfig` plus the ``ConditionalUnet1D`` noise net's sizes (DP's / DP3's Adroit UNet)."""
+
+    down_dims: tuple[int, ...] = (512, 1024, 2048)
+    diffusion_step_embed_dim: int = 128
+    blocks_per_level: int = 2             # residual blocks per UNet level (1 in DP3's simple_dp3)
+    kernel_size: int = 5
+    n_groups: int = 8
+    fast_short_conv: bool = True          # same math, faster short-horizon convs (see conditional_unet1d)
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.down_dims = tuple(self.down_dims)
+        check_unet_diffusion_config(self)
 
 
 def check_unet_diffusion_config(cfg) -> None:
-    """``ValueError`` for a bad prediction type, a horizon the UNet cannot halve ``len(down_dims) - 1`` times,
-    a timeline with ``To - 1 + Ta > Tp``, or ``down_dims`` not divisible by ``n_groups`` (GroupNorm)."""
-    if cfg.prediction_type not in PREDICTION_TYPES:
-        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {cfg.prediction_type!r}")
+    """``ValueError`` for a horizon the UNet cannot halve ``len(down_dims) - 1`` times or ``down_dims`` not
+    divisible by ``n_groups`` (GroupNorm); the timeline and scheduler are :class:`DiffusionConfig`'s check."""
     factor = 2 ** (len(cfg.down_dims) - 1)
     if cfg.horizon % factor != 0:
         raise ValueError(f"horizon {cfg.horizon} must be a multiple of {factor} for down_dims {cfg.down_dims}")
-    if not (1 <= cfg.n_obs_steps and 1 <= cfg.n_action_steps
-            and cfg.n_obs_steps - 1 + cfg.n_action_steps <= cfg.horizon):
-        raise ValueError(
-            f"need n_obs_steps - 1 + n_action_steps <= horizon, got To={cfg.n_obs_steps}, "
-            f"Ta={cfg.n_action_steps}, Tp={cfg.horizon}"
-        )
     if any(d % cfg.n_groups for d in cfg.down_dims):
         raise ValueError(f"down_dims {cfg.down_dims} must be divisible by n_groups={cfg.n_groups}")
 

@@ -35,6 +35,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from envs.timeline import check_timeline
+
 __all__ = ["WindowSampler", "episode_table", "split_episodes"]
 
 NestedKey = str | tuple[str, ...]
@@ -158,19 +160,9 @@ class WindowSampler:
         in_memory: bool | None = None,
         max_in_memory_bytes: int = 8 << 30,
     ):
-        if n_obs_steps < 1 or horizon < 1:
-            raise ValueError(f"n_obs_steps and horizon must be >= 1, got {n_obs_steps}, {horizon}")
-        if horizon < n_obs_steps:
-            raise ValueError(
-                f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps}): actions start at o_s"
-            )
         if n_action_steps is None:
             n_action_steps = horizon - n_obs_steps + 1
-        if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
-            raise ValueError(
-                f"n_action_steps must be in [1, horizon - n_obs_steps + 1] = [1, {horizon - n_obs_steps + 1}], "
-                f"got {n_action_steps}"
-            )
+        check_timeline(horizon, n_obs_steps, n_action_steps)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         table = _as_table(dataset)

@@ -63,7 +63,9 @@ def test_predicts_chunks_of_the_right_shape_deterministically():
     assert a1.shape == (3, policy.horizon, A)
     assert torch.isfinite(a1).all() and torch.equal(a1, a2)
     assert policy.obs_encoder.obs_keys == ["pixels", "depth", "intrinsics", "extrinsics", "agent_pos"]
-    assert policy.obs_encoder.out_dim == 2 * (4 + 1) * 32 + 384
+    condition = policy.encode(obs)  # token-shaped: 4 queries + 1 state token of 32 per frame, and the instruction
+    assert condition["tokens"].shape == (3, 2, 4 + 1, 32) and condition["instruction"].shape == (3, 384)
+    torch.testing.assert_close(condition["instruction"][2], policy.obs_encoder.instruction_emb, rtol=0, atol=0)
 
 
 def test_runs_in_receding_horizon_policy():
@@ -101,7 +103,7 @@ def test_film_makes_the_condition_depend_on_the_instruction():
     q1, _ = build(tiny_cfg(use_film=False), instruction="press the button")
     q2, _ = build(tiny_cfg(use_film=False), instruction="open the drawer")
     torch.testing.assert_close(q1.obs_encoder.tokens(obs), q2.obs_encoder.tokens(obs))
-    assert not torch.equal(q1.encode(obs), q2.encode(obs))
+    assert not torch.equal(q1.encode(obs)["instruction"], q2.encode(obs)["instruction"])
 
 
 def test_instruction_embedding_is_a_saved_buffer():
@@ -111,7 +113,40 @@ def test_instruction_embedding_is_a_saved_buffer():
     fresh, _ = build(instruction=None)
     assert fresh.obs_encoder.instruction_emb.abs().sum() == 0
     fresh.load_state_dict(state)
-    torch.testing.assert_close(fresh.encode(obs_window(2)), policy.encode(obs_window(2)))
+    torch.testing.assert_close(fresh.encode(obs_window(2)).to_dict(), policy.encode(obs_window(2)).to_dict())
+
+
+def test_weights_saved_under_the_old_encoder_key_names_still_load(tmp_path):
+    """Checkpoints written while the UNet and Q-Former sat in a nested ``observation`` module (before the two
+    encoder classes became one) name them ``obs_encoder.observation.{unet_encoder,qformer}.*``."""
+    from safetensors import safe_open
+    from safetensors.torch import load_model, save_model
+    from torch import nn
+
+    policy, _ = build(instruction="press the button")
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.01 * torch.randn_like(p))  # weights unlike a fresh build's
+    enc = policy.obs_encoder
+    old_enc, nested = nn.Module(), nn.Module()  # the old module tree over the same tensors
+    nested.unet_encoder, nested.qformer = enc.unet_encoder, enc.qformer
+    old_enc.register_buffer("instruction_emb", enc.instruction_emb)
+    old_enc.observation, old_enc.normalizer, old_enc.state_proj = nested, enc.normalizer, enc.state_proj
+    old = nn.Module()
+    old.obs_encoder, old.noise_net, old.action_normalizer = old_enc, policy.noise_net, policy.action_normalizer
+    file = str(tmp_path / "weights.safetensors")
+    save_model(old, file)  # as the checkpoint manager writes weights (tied tensors stored once)
+    with safe_open(file, "pt") as f:
+        assert any(k.startswith("obs_encoder.observation.qformer.") for k in f.keys())  # noqa: SIM118
+
+    fresh, _ = build(instruction=None, seed=1)
+    load_model(fresh, file, strict=True)  # as checkpoints are loaded
+    state = policy.state_dict()
+    for key, value in fresh.state_dict().items():
+        torch.testing.assert_close(value, state[key], rtol=0, atol=0, msg=key)
+    a1 = fresh.predict_action(obs_window(2), generator=torch.Generator().manual_seed(3))
+    a2 = policy.predict_action(obs_window(2), generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("top_k", [1, 2])
@@ -145,13 +180,13 @@ def test_loss_has_moe_balance_and_trains_the_routers():
 
 def test_backbone_from_scratch_trains_and_freeze_flag_is_honoured():
     policy, loss = build()  # no pretrained: the backbone is trained with the policy
-    unet = policy.obs_encoder.observation.unet_encoder.model.unet
+    unet = policy.obs_encoder.unet_encoder.model.unet
     assert all(p.requires_grad for p in unet.parameters())
     out = loss(window_batch(policy))
     out["loss_diffusion"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in unet.parameters())
     frozen, _ = build(tiny_cfg(freeze_encoder=True))
-    assert not any(p.requires_grad for p in frozen.obs_encoder.observation.unet_encoder.parameters())
+    assert not any(p.requires_grad for p in frozen.obs_encoder.unet_encoder.parameters())
 
 
 # ----------------------------------------------------------------------------------------------- recipes (slow)
@@ -236,7 +271,7 @@ def test_metaworld_recipe_with_pretrained_backbone(pretrained_run, monkeypatch):
     policy, cfg, _ = restore_policy(run)
     pre = cfg.model.backbone.build()
     load_weights(root / "pretrain", pre, which="ema")
-    unet = policy.obs_encoder.observation.unet_encoder.model.unet
+    unet = policy.obs_encoder.unet_encoder.model.unet
     for a, b in zip(unet.parameters(), pre.unet.parameters()):
         torch.testing.assert_close(a, b)
     emb = HashTextEncoder().encode(cfg_instruction(cfg.task))[0]

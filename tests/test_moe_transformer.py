@@ -102,7 +102,9 @@ def test_paper_defaults():
 
 
 def test_reuse_kernels_memo_matches_and_invalidates_after_update():
-    from agents.networks.moe_transformer import FlatConditionMoENet
+    from tensordict import TensorDict
+
+    from agents.networks.moe_transformer import TokenConditionMoENet
 
     net = _net()
     x, _, obs, lang = _inputs()
@@ -122,11 +124,13 @@ def test_reuse_kernels_memo_matches_and_invalidates_after_update():
     with torch.no_grad(), net.reuse_kernels():
         torch.testing.assert_close(net(x, ts[0], obs, lang), fresh.detach())
     assert net._memo_key != key and sorted(net._memo.table) == [90]
-    # flat-condition adapter for DiffusionPolicy: same output as the token interface
-    flat = FlatConditionMoENet(net, n_obs_steps=2, tokens_per_step=3)
-    cond = torch.cat([obs.reshape(3, -1), lang.reshape(3, -1)], -1)
-    torch.testing.assert_close(flat(x, ts[1], cond), net(x, ts[1], obs.view(3, 2, 3, 32), lang))
+    # token-condition adapter for DiffusionPolicy: a TensorDict condition, same output as the token interface
+    head = TokenConditionMoENet(net)
+    tokens = obs.view(3, 2, 3, 32)
+    cond = TensorDict({"tokens": tokens, "instruction": lang.reshape(3, -1)}, [3])
+    torch.testing.assert_close(head(x, ts[1], cond), net(x, ts[1], tokens, lang), rtol=0, atol=0)
+    assert not torch.equal(head(x, ts[1], cond.exclude("instruction")), head(x, ts[1], cond))  # language is used
     with pytest.raises(ValueError):
-        flat.check_horizon(11)
-    with pytest.raises(ValueError):
-        flat(x, ts[1], cond[:, 1:])
+        head.check_horizon(11)
+    with pytest.raises(KeyError):
+        head(x, ts[1], cond.exclude("tokens"))

@@ -228,11 +228,13 @@ def test_loss_module_and_cross_view_eval():
         evaluate_cross_view(model, batch, num_sources=3)
 
 
-def test_observation_module_feeds_policy_head():
-    from tensordict import TensorDict
-
-    from agents.networks.moe_transformer import MoETransformerConfig, MoETransformerNoiseNet
-    from encoders.diffuview.observation import DiffuViewObservationEncoder, make_observation_module
+def test_observation_encoder_feeds_policy_head():
+    from agents.networks.moe_transformer import (
+        MoETransformerConfig,
+        MoETransformerNoiseNet,
+        TokenConditionMoENet,
+    )
+    from encoders.diffuview.observation import DiffuViewObservationEncoder
     from encoders.diffuview.qformer import FiLMQFormer
     from encoders.diffuview.text import HashTextEncoder
 
@@ -242,19 +244,21 @@ def test_observation_module_feeds_policy_head():
     )  # frames ~ views
     enc = DiffuViewUNetEncoder(_model())
     qf = FiLMQFormer(enc.feature_channels, num_queries=4, dim=32, num_layers=1, text_dim=16)
-    module = make_observation_module(DiffuViewObservationEncoder(enc, qf))
+    text = HashTextEncoder(16).encode(["open the door"])[0]
+    encoder = DiffuViewObservationEncoder(enc, qf, n_obs_steps=to, instruction_emb=text, state_dim=None,
+                                          max_depth=100.0)
     obs = {
         "pixels": (views["rgb"] * 255).to(torch.uint8).permute(0, 1, 3, 4, 2),
         "depth": views["depth"],
         "intrinsics": views["intrinsics"],
         "extrinsics": views["extrinsics"],
     }
-    text = HashTextEncoder(16).encode(["open the door", "close the drawer"])
-    td = module(TensorDict({"obs": TensorDict(obs, [b, to]), "instruction_emb": text}, [b]))
-    tokens = td["obs_tokens"]
-    assert tokens.shape == (b, to, 4, 32)
+    condition = encoder.encode(obs)
+    assert condition["tokens"].shape == (b, to, 4, 32) and condition["instruction"].shape == (b, 16)
+    with pytest.raises(ValueError, match="feature channels"):
+        DiffuViewObservationEncoder(enc, FiLMQFormer([8], num_queries=4, dim=32, text_dim=16), to, text, None, 1.0)
     net = MoETransformerNoiseNet(MoETransformerConfig.quick(5, width=32, depth=1, obs_dim=32, lang_dim=16))
-    eps = net(torch.randn(b, 10, 5), torch.tensor([3, 50]), tokens, text)
+    eps = TokenConditionMoENet(net)(torch.randn(b, 10, 5), torch.tensor([3, 50]), condition)
     assert eps.shape == (b, 10, 5)
 
 

@@ -1,1 +1,2 @@
-"""Loss modules: ``diffusion_loss.DiffusionLoss`` and the auxiliary-loss rule in ``composite``."""
+"""Loss modules: ``diffusion_loss.DiffusionLoss``, the auxiliary-loss rule in ``composite``, DP4's ``dp4_loss`` and
+the mixture-of-experts balance term in ``moe_balance`` (import from the submodules)."""

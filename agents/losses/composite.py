@@ -73,7 +73,7 @@ class CompositeLoss(LossModule):
                 continue
             aux_out = aux.loss_module(tensordict)
             for key, value in aux_out.items():
-                if key in out.keys():
+                if key in out.keys():  # noqa: SIM118 (TensorDict)
                     raise KeyError(f"loss key {key!r} of {type(aux.loss_module).__name__} is already taken")
                 if isinstance(key, str) and key.startswith("loss_"):
                     out.set(key, value * w)

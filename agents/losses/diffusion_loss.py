@@ -3,13 +3,15 @@
 Reads ``("obs", key)`` ``[B, To, ...]``, ``action`` ``[B, Tp, A]`` and ``action_is_pad`` ``[B, Tp]``; normalises
 the actions, adds DDPM noise at a random step, and returns ``loss_diffusion``: the MSE between the network output
 and its target (the noise for "epsilon", the clean actions for "sample"), averaged over non-padded steps only.
-As a side effect it writes the encoder's ``condition`` ``[B, D]`` into the batch, with gradients attached, so
-auxiliary losses in a :class:`~agents.losses.composite.CompositeLoss` can read and train through it.
+As a side effect it writes the encoder's ``condition`` (``[B, D]``, or DiffuView's token TensorDict ``[B]``) into
+the batch, with gradients attached, so auxiliary losses in a :class:`~agents.losses.composite.CompositeLoss` can
+read and train through it.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -33,7 +35,7 @@ class DiffusionLoss(LossModule):
             obs: sub-tensordict of windowed observations ``[B, To, ...]``.
             action: clean demonstration actions ``[B, Tp, A]``.
             action_is_pad: bool ``[B, Tp]``, True where the action is padding past the episode end.
-            condition: where the encoder's condition ``[B, To*D]`` is written.
+            condition: where the encoder's condition (``[B, To*D]`` or a TensorDict ``[B]``) is written.
         """
 
         obs: NestedKey = "obs"
@@ -42,7 +44,7 @@ class DiffusionLoss(LossModule):
         condition: NestedKey = "condition"
 
     default_keys = _AcceptedKeys
-    out_keys = ["loss_diffusion"]
+    out_keys: ClassVar[list[str]] = ["loss_diffusion"]
 
     def __init__(self, policy: DiffusionPolicy, reduction: str = "mean"):
         super().__init__()

@@ -289,27 +289,18 @@ class MoETransformerNoiseNet(nn.Module):
         return (out, self.last_aux) if return_aux else out
 
 
-class FlatConditionMoENet(nn.Module):
-    """Adapter for ``agents.diffusion_policy.DiffusionPolicy``'s ``noise_net(sample, timestep, cond [B, F])``.
+class TokenConditionMoENet(nn.Module):
+    """Adapter for ``agents.diffusion_policy.DiffusionPolicy``'s ``noise_net(sample, timestep, condition)``.
 
-    ``cond`` is the concatenation of the flattened observation tokens ``[B, To * K * obs_dim]`` and (when
-    ``lang_dim > 0``) the language embedding ``[B, lang_dim]``; it is split back into ``[B, To, K, obs_dim]`` and
-    ``[B, 1, lang_dim]`` for ``MoETransformerNoiseNet``. ``reuse_kernels``/``check_horizon`` are forwarded; the
-    last balance term is ``self.net.last_aux["moe_balance"]``.
+    ``condition`` is a TensorDict ``[B]`` in token form, as ``encoders.diffuview.observation`` writes it:
+    ``tokens`` ``[B, To, K, obs_dim]`` (or ``[B, K, obs_dim]``) and, optionally, ``instruction`` ``[B, lang_dim]``;
+    they go to ``MoETransformerNoiseNet`` as observation and language tokens. ``reuse_kernels``/``check_horizon``
+    are forwarded; the last balance term is ``self.net.last_aux["moe_balance"]``.
     """
 
-    def __init__(
-        self, net: MoETransformerNoiseNet, n_obs_steps: int, tokens_per_step: int, with_lang: bool = True
-    ):
+    def __init__(self, net: MoETransformerNoiseNet, tokens_key: str = "tokens", lang_key: str | None = "instruction"):
         super().__init__()
-        self.net, self.n_obs_steps, self.tokens_per_step, self.with_lang = (
-            net,
-            n_obs_steps,
-            tokens_per_step,
-            with_lang,
-        )
-        cfg = net.config
-        self.cond_dim = n_obs_steps * tokens_per_step * cfg.obs_dim + (cfg.lang_dim if with_lang else 0)
+        self.net, self.tokens_key, self.lang_key = net, tokens_key, lang_key
 
     def check_horizon(self, horizon: int) -> None:
         self.net.check_horizon(horizon)
@@ -317,11 +308,6 @@ class FlatConditionMoENet(nn.Module):
     def reuse_kernels(self):
         return self.net.reuse_kernels()
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        if cond.shape[-1] != self.cond_dim:
-            raise ValueError(f"cond must be [B, {self.cond_dim}], got {tuple(cond.shape)}")
-        cfg = self.net.config
-        n_obs = self.n_obs_steps * self.tokens_per_step * cfg.obs_dim
-        obs = cond[:, :n_obs].reshape(cond.shape[0], self.n_obs_steps, self.tokens_per_step, cfg.obs_dim)
-        lang = cond[:, n_obs:].unsqueeze(1) if self.with_lang else None
-        return self.net(sample, timestep, obs, lang)
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, condition) -> torch.Tensor:
+        lang = condition.get(self.lang_key, None) if self.lang_key is not None else None
+        return self.net(sample, timestep, condition[self.tokens_key], lang)

@@ -18,7 +18,7 @@ from encoders.diffuview.latent import (
     train_autoencoder,
 )
 from encoders.diffuview.multiview_unet import MultiViewAttention, MultiViewUNet, MultiViewUNetConfig
-from encoders.diffuview.observation import DiffuViewObservationEncoder, make_observation_module
+from encoders.diffuview.observation import DiffuViewObservationEncoder
 from encoders.diffuview.pretraining import (
     MultiViewDiffusion,
     MultiViewDiffusionLoss,
@@ -55,7 +55,6 @@ __all__ = [
     "TinyAutoencoder",
     "evaluate_cross_view",
     "images_to_float",
-    "make_observation_module",
     "make_text_encoder",
     "plucker_rays",
     "project_depth_to_camera",
