@@ -10,16 +10,21 @@ machine's load hits both sides alike:
   reuse and FiLM planning; same math) and ``sparse_point_backward=True`` (back-prop only through the max-pool
   winners; same gradients).
 
+With ``--untrimmed`` a third side is timed in the same rounds: ours with every UNet kernel tap kept (the layout
+``make_unet_diffusion_policy`` built before it dropped the padding-only taps for the horizon), printed as the ratio
+of that to ours: what the trim itself gives.
+
 A training step is ``Trainer.train_step``: the loss forward, the finiteness check, backward, gradient clipping, the
 trainer's AdamW (fused on CPU and CUDA, the same optimiser on both sides), the LR scheduler and the EMA update. Wall
 and process-CPU times are both printed: on a shared machine CPU time is the steadier one.
 
-    python benchmarks/policy_speed.py --configs quick paper --reps 5 --train-reps 3
+    python benchmarks/policy_speed.py --configs quick paper --reps 5 --train-reps 3 [--untrimmed]
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
 import tempfile
 import time
@@ -66,9 +71,24 @@ def interleaved(fns: dict[str, Callable[[], object]], device: torch.device, reps
             for name, ts in times.items()}
 
 
-def _ratio_line(label: str, unit: str, ref: tuple[float, float], ours: tuple[float, float]) -> str:
-    return (f"  {label} [wall (cpu)]: ours {ours[0]:8.2f} ({ours[1]:8.2f}) {unit} | plain-eager ref {ref[0]:8.2f} "
+def _ratio_line(label: str, unit: str, ref: tuple[float, float], ours: tuple[float, float],
+                ref_name: str = "plain-eager ref") -> str:
+    return (f"  {label} [wall (cpu)]: ours {ours[0]:8.2f} ({ours[1]:8.2f}) {unit} | {ref_name} {ref[0]:8.2f} "
             f"({ref[1]:8.2f}) {unit} = {ref[0] / ours[0]:.2f}x ({ref[1] / ours[1]:.2f}x)")
+
+
+def untrimmed_agent(policy, ref_policy, cfg: DP3Config):
+    """``(policy, loss)``: a copy of ``policy`` whose UNet keeps every kernel tap (fast path on, no ``horizon``),
+    with the full-layout weights of ``ref_policy``: the same outputs, the parameter count before the trim."""
+    from agents.losses.diffusion_loss import DiffusionLoss
+    from agents.networks.conditional_unet1d import ConditionalUnet1D
+
+    full = copy.deepcopy(policy)
+    full.noise_net = ConditionalUnet1D(
+        ACTION_DIM, policy.obs_encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size,
+        cfg.n_groups, fast_short_conv=True, blocks_per_level=cfg.blocks_per_level)
+    full.noise_net.load_state_dict(ref_policy.noise_net.state_dict())
+    return full, DiffusionLoss(full)
 
 
 def chunk_fn(policy, device: torch.device) -> Callable[[], object]:
@@ -90,6 +110,12 @@ def train_step_fn(policy, loss, device: torch.device, b: int, run_dir: str) -> C
     return lambda: trainer.train_step(td.clone(False))
 
 
+def _print_rows(label: str, unit: str, t: dict[str, tuple[float, float]]) -> None:
+    print(_ratio_line(label, unit, t["ref"], t["ours"]))
+    if "untrimmed" in t:
+        print(_ratio_line(label, unit, t["untrimmed"], t["ours"], ref_name="ours untrimmed"))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--configs", nargs="+", default=["quick"], choices=["quick", "paper"])
@@ -97,6 +123,8 @@ def main() -> None:
     parser.add_argument("--train-reps", type=int, default=3, help="training-step rounds (median)")
     parser.add_argument("--batches", nargs="+", type=int, default=[32, 128])
     parser.add_argument("--no-train", action="store_true", help="latency only")
+    parser.add_argument("--untrimmed", action="store_true",
+                        help="also time ours with every UNet kernel tap kept (what the trim gives)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args()
@@ -108,19 +136,25 @@ def main() -> None:
         torch.manual_seed(0)
         ref_policy, ref_loss = make_dp3_agent(make(fast_short_conv=False, sparse_point_backward=False), SHAPES,
                                               ACTION_DIM)
-        policy, loss = make_dp3_agent(make(fast_short_conv=True, sparse_point_backward=True), SHAPES, ACTION_DIM)
+        cfg = make(fast_short_conv=True, sparse_point_backward=True)
+        policy, loss = make_dp3_agent(cfg, SHAPES, ACTION_DIM)
         policy.load_state_dict(ref_policy.state_dict())
-        ref_policy.to(device), policy.to(device)
-        n_params = sum(p.numel() for p in policy.parameters()) / 1e6
-        print(f"\n[{name}] {n_params:.2f}M params")
-        t = interleaved({"ref": chunk_fn(ref_policy, device), "ours": chunk_fn(policy, device)}, device,
+        sides = {"ref": (ref_policy, ref_loss), "ours": (policy, loss)}
+        if args.untrimmed:
+            sides["untrimmed"] = untrimmed_agent(policy, ref_policy, cfg)
+        for side_policy, _ in sides.values():
+            side_policy.to(device)
+        counts = {side: sum(p.numel() for p in agent[0].parameters()) / 1e6 for side, agent in sides.items()}
+        print(f"\n[{name}] {counts['ours']:.2f}M params (plain-eager ref {counts['ref']:.2f}M)")
+        t = interleaved({side: chunk_fn(side_policy, device) for side, (side_policy, _) in sides.items()}, device,
                         args.reps, scale=1e3)
-        print(_ratio_line(f"DDIM-{policy.num_inference_steps} chunk latency b1", "ms", t["ref"], t["ours"]))
+        label = f"DDIM-{policy.num_inference_steps} chunk latency b1"
+        _print_rows(label, "ms", t)
         for b in [] if args.no_train else args.batches:
-            with tempfile.TemporaryDirectory() as ref_dir, tempfile.TemporaryDirectory() as our_dir:
-                t = interleaved({"ref": train_step_fn(ref_policy, ref_loss, device, b, ref_dir),
-                                 "ours": train_step_fn(policy, loss, device, b, our_dir)}, device, args.train_reps)
-            print(_ratio_line(f"Trainer.train_step b{b}", "s", t["ref"], t["ours"]))
+            with tempfile.TemporaryDirectory() as tmp:
+                t = interleaved({side: train_step_fn(p, side_loss, device, b, f"{tmp}/{side}")
+                                 for side, (p, side_loss) in sides.items()}, device, args.train_reps)
+            _print_rows(f"Trainer.train_step b{b}", "s", t)
 
 
 if __name__ == "__main__":

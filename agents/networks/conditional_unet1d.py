@@ -25,6 +25,7 @@ way, checked by tests/test_unet.py):
 from __future__ import annotations
 
 import contextlib
+import itertools
 import math
 
 import torch
@@ -42,6 +43,22 @@ def trimmed_taps(weight: torch.Tensor, length: int) -> tuple[torch.Tensor, int]:
     if used == half:
         return weight, half
     return weight[:, :, half - used: half + used + 1].contiguous(), used
+
+
+def fit_kernel_taps(tensor: torch.Tensor, taps: int) -> torch.Tensor:
+    """A 'same' kernel (or a tensor laid out like one, e.g. its AdamW moments) ``[C_out, C_in, k]`` with its taps
+    cropped or zero-padded around the centre to ``taps`` (both odd): how a kernel moves between the full layout and
+    the one trimmed for a short horizon (the dropped outer taps only ever multiply zero padding)."""
+    k = tensor.shape[-1]
+    if k == taps:
+        return tensor
+    if k % 2 != 1 or taps % 2 != 1:
+        raise ValueError(f"kernel taps must be odd to keep their centre, got {k} -> {taps}")
+    if k > taps:  # full layout -> trimmed: keep the centre taps
+        cut = (k - taps) // 2
+        return tensor[..., cut: cut + taps].contiguous()
+    pad = (taps - k) // 2  # trimmed -> full: the dropped taps were never used, zeros keep the same output
+    return F.pad(tensor, (pad, pad))
 
 
 # Sequences up to this length use the matrix-product (im2col) formulation of the 'same' convolution and of the
@@ -127,7 +144,8 @@ class SameConv1d(nn.Conv1d):
     level keeps its centre tap only (at DP3's horizon 4 that drops ~65 % of the paper UNet's weights, which would
     get zero gradient yet be updated by AdamW, averaged by EMA and checkpointed). The output is the same; state
     dicts of either layout load into the other (the full layout's extra taps are sliced off on load, and a trimmed
-    kernel loads into a full layer with zeros in the missing taps), so old checkpoints keep loading.
+    kernel loads into a full layer with zeros in the missing taps), so old checkpoints keep loading; the
+    checkpoint loader fits their AdamW moments the same way (:meth:`adapt_saved_tensor`).
 
     Inside :meth:`ConditionalUnet1D.reuse_kernels` (one action chunk's denoising loop, no gradients) kernels
     trimmed further for the input length are built once and reused at every step; outside it they are sliced at
@@ -153,18 +171,24 @@ class SameConv1d(nn.Conv1d):
         self.max_length = max_length if stored < kernel_size else None  # a limit only when taps were dropped
         self.kernel_cache: dict[int, tuple[torch.Tensor, int]] | None = None  # {length: (kernel, used)}
 
+    def adapt_saved_tensor(self, name: str, tensor: torch.Tensor) -> torch.Tensor:
+        """``tensor``, saved for parameter ``name`` (its value or a same-shaped optimiser moment) by this layer in
+        the other layout (full or trimmed kernel), in this layer's layout; any other tensor is returned as it is.
+        The checkpoint loader calls it for AdamW's moments; ``load_state_dict`` for the weight."""
+        mine = self.weight.shape
+        if (name == "weight" and tensor.ndim == 3 and tuple(tensor.shape[:2]) == tuple(mine[:2])
+                and tensor.shape[-1] != mine[-1] and tensor.shape[-1] % 2 == 1):
+            return fit_kernel_taps(tensor, mine[-1])
+        return tensor
+
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         key = prefix + "weight"
         weight = state_dict.get(key)
-        mine = self.weight.shape[-1]
-        if weight is not None and weight.ndim == 3 and weight.shape[-1] != mine and weight.shape[-1] % 2 == 1:
-            state_dict = dict(state_dict)
-            if weight.shape[-1] > mine:  # full layout -> trimmed: keep the centre taps
-                cut = (weight.shape[-1] - mine) // 2
-                state_dict[key] = weight[:, :, cut: cut + mine]
-            else:  # trimmed -> full: the dropped taps were never used, zeros keep the same output
-                pad = (mine - weight.shape[-1]) // 2
-                state_dict[key] = F.pad(weight, (pad, pad))
+        if weight is not None:
+            fitted = self.adapt_saved_tensor("weight", weight)
+            if fitted is not weight:
+                state_dict = dict(state_dict)
+                state_dict[key] = fitted
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -286,7 +310,7 @@ class ConditionalUnet1D(nn.Module):
         cond_dim = dsed + global_cond_dim
         k, g, f = kernel_size, n_groups, fast_short_conv
         widths = (input_dim,) + down_dims
-        in_out = list(zip(widths[:-1], widths[1:]))
+        in_out = list(itertools.pairwise(widths))
 
         self.down_modules = nn.ModuleList()
         for i, (c_in, c_out) in enumerate(in_out):

@@ -22,6 +22,10 @@ file is read and checked (readable, complete, finite tensors) before any module 
 :class:`CheckpointCorruptError` naming it, and :meth:`CheckpointManager.load_newest` falls back to the newest
 intact checkpoint, saying which it skipped and why. A fallback has no optimiser state; the trainer then resumes
 with fresh AdamW moments and says so (``Trainer.resume``).
+
+A module whose parameter layout changed between versions (the UNet's conv kernels, trimmed for a short horizon)
+defines ``adapt_saved_tensor(name, tensor)``: ``load_state_dict`` uses it for the weights (raw and EMA) and
+:func:`fit_optimizer_state` for the optimiser moments saved in the other layout, so both layouts resume.
 """
 from __future__ import annotations
 
@@ -51,6 +55,7 @@ __all__ = [
     "CheckpointWriteError",
     "NoCheckpointError",
     "capture_rng_state",
+    "fit_optimizer_state",
     "load_weights",
     "read_checkpoint_meta",
     "restore_rng_state",
@@ -156,6 +161,53 @@ def restore_rng_state(state: Mapping[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Optimiser state saved in another parameter layout
+# ---------------------------------------------------------------------------------------------------------------
+
+def fit_optimizer_state(saved: Mapping[str, Any], optimizer: torch.optim.Optimizer, modules: nn.Module,
+                        source: str | Path = "the checkpoint") -> dict[str, Any]:
+    """``saved`` (an ``optimizer.state_dict()``) with every per-parameter tensor shaped like its parameter but of
+    another shape (e.g. AdamW's ``exp_avg`` / ``exp_avg_sq`` of a full-layout conv kernel, now trimmed) passed
+    through the owning module's ``adapt_saved_tensor(name, tensor)``.
+
+    Parameters are matched by position, as ``Optimizer.load_state_dict`` does (a different group layout is left to
+    its error). A moment that still does not fit its parameter raises :class:`CheckpointMismatchError` naming it,
+    instead of loading silently and failing (or worse, broadcasting) at the next step.
+    """
+    saved_ids = [i for group in saved.get("param_groups", []) for i in group["params"]]
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    if len(saved_ids) != len(params) or not saved.get("state"):
+        return dict(saved)
+    owners = {id(p): (module, name) for module in modules.modules() for name, p in module.named_parameters(
+        recurse=False)}
+    names: dict[int, str] = {}
+    for name, p in modules.named_parameters(remove_duplicate=False):
+        names.setdefault(id(p), name)
+    state = dict(saved["state"])
+    for saved_id, param in zip(saved_ids, params):
+        entry = state.get(saved_id)
+        if entry is None:
+            continue
+        fitted = dict(entry)
+        for key, value in entry.items():
+            if not (isinstance(value, torch.Tensor) and value.ndim == param.ndim and value.ndim > 0
+                    and value.shape != param.shape):
+                continue
+            module, name = owners.get(id(param), (None, None))
+            adapt = getattr(module, "adapt_saved_tensor", None)
+            if adapt is not None:
+                value = adapt(name, value)
+            if value.shape != param.shape:
+                raise CheckpointMismatchError(
+                    f"{source} holds optimiser state {key!r} of shape {tuple(entry[key].shape)} for parameter "
+                    f"{names.get(id(param), '<unnamed>')!r}, which now has shape {tuple(param.shape)}: the model "
+                    "was built differently; resume with the original model config or start a new run dir")
+            fitted[key] = value
+        state[saved_id] = fitted
+    return dict(saved, state=state)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -324,28 +376,31 @@ class CheckpointManager:
             raise CheckpointMismatchError(
                 f"checkpoint {path} was written by agent {meta.get('agent')!r}, but this run is agent "
                 f"{self.agent!r}; point --run_dir at a run of {self.agent!r} or start a new run dir")
-        if self.config is not None and "fingerprint" in meta:
-            if meta["fingerprint"] != config_fingerprint(self.config):
-                now = fingerprint_items(self.config)
-                then = meta.get("fingerprint_items", {})
-                defaults = fingerprint_defaults(self.config)
-                # a field added since the checkpoint was written, at its default, computes what the old code did
-                diffs = [f"{k}: {then.get(k, '<absent>')!r} in checkpoint, {now.get(k, '<absent>')!r} now"
-                         for k in sorted(set(now) | set(then)) if then.get(k, "<absent>") != now.get(k, "<absent>")
-                         and not (k not in then and k in defaults and now[k] == defaults[k])]
-                if then and not diffs:
-                    return meta
-                raise CheckpointMismatchError(
-                    f"checkpoint {path} was trained under a different config; differing fields: "
-                    + ("; ".join(diffs) or "(fingerprint differs)")
-                    + ". Resume with the original values or start a new run dir.")
+        if (self.config is not None and "fingerprint" in meta
+                and meta["fingerprint"] != config_fingerprint(self.config)):
+            now = fingerprint_items(self.config)
+            then = meta.get("fingerprint_items", {})
+            defaults = fingerprint_defaults(self.config)
+            # a field added since the checkpoint was written, at its default, computes what the old code did
+            diffs = [f"{k}: {then.get(k, '<absent>')!r} in checkpoint, {now.get(k, '<absent>')!r} now"
+                     for k in sorted(set(now) | set(then)) if then.get(k, "<absent>") != now.get(k, "<absent>")
+                     and not (k not in then and k in defaults and now[k] == defaults[k])]
+            if then and not diffs:
+                return meta
+            raise CheckpointMismatchError(
+                f"checkpoint {path} was trained under a different config; differing fields: "
+                + ("; ".join(diffs) or "(fingerprint differs)")
+                + ". Resume with the original values or start a new run dir.")
         return meta
 
     def load(self, path: str | Path, modules: nn.Module, ema_model: nn.Module | None = None,
-             map_location: str | torch.device = "cpu") -> dict[str, Any]:
+             map_location: str | torch.device = "cpu", optimizer: torch.optim.Optimizer | None = None
+             ) -> dict[str, Any]:
         """Verify, read and check every file, then load weights into ``modules`` (and ``ema_model``) and return the
         ``state.pt`` dict, with ``optimizer`` from ``optimizer.pt`` when the checkpoint kept it (absent otherwise).
-        A damaged file raises :class:`CheckpointCorruptError` before any module is changed."""
+        A damaged file raises :class:`CheckpointCorruptError` before any module is changed. With ``optimizer``
+        (over parameters of ``modules``) the returned optimiser state is fitted to its parameters' layout
+        (:func:`fit_optimizer_state`); it is not loaded into it."""
         from safetensors.torch import load_model
 
         path = Path(path)
@@ -358,13 +413,16 @@ class CheckpointManager:
         state = read_state(path / "state.pt", map_location)
         if (path / OPTIMIZER_FILE).exists():  # checkpoints of older rl4d versions keep it inside state.pt
             state["optimizer"] = read_state(path / OPTIMIZER_FILE, map_location)
+        if optimizer is not None and "optimizer" in state:
+            state["optimizer"] = fit_optimizer_state(state["optimizer"], optimizer, modules, path / OPTIMIZER_FILE)
         load_model(modules, str(files[0]), strict=True)
         if ema_model is not None:
             load_model(ema_model, str(files[1]), strict=True)
         return state
 
     def load_newest(self, modules: nn.Module, ema_model: nn.Module | None = None,
-                    map_location: str | torch.device = "cpu") -> tuple[Path | None, dict[str, Any] | None]:
+                    map_location: str | torch.device = "cpu", optimizer: torch.optim.Optimizer | None = None
+                    ) -> tuple[Path | None, dict[str, Any] | None]:
         """Load the newest intact checkpoint: ``(path, state)``, or ``(None, None)`` when there is none.
 
         Damaged checkpoints are skipped newest first, each reported on stderr with the reason; when every one is
@@ -372,7 +430,8 @@ class CheckpointManager:
         skipped = []
         for path in reversed(self.checkpoints()):
             try:
-                return path, self.load(path, modules, ema_model=ema_model, map_location=map_location)
+                return path, self.load(path, modules, ema_model=ema_model, map_location=map_location,
+                                       optimizer=optimizer)
             except CheckpointCorruptError as err:
                 print(f"[rl4d] skipping damaged checkpoint {path.name}: {err}", file=sys.stderr, flush=True)
                 skipped.append(path.name)

@@ -510,13 +510,13 @@ class Trainer:
         restart), and a warning says the run is then no longer bitwise equal to an uninterrupted one."""
         ema_model = self.ema.model if self.ema else None
         if path is None:
-            path, state = self.checkpoints.load_newest(self.modules, ema_model=ema_model)
+            path, state = self.checkpoints.load_newest(self.modules, ema_model=ema_model, optimizer=self.optimizer)
             if path is None:
                 self._say(f"[rl4d] no checkpoint in {self.checkpoints.directory}; starting fresh")
                 return False
         else:
             path = Path(path)
-            state = self.checkpoints.load(path, self.modules, ema_model=ema_model)
+            state = self.checkpoints.load(path, self.modules, ema_model=ema_model, optimizer=self.optimizer)
         if "optimizer" in state:
             self.optimizer.load_state_dict(state["optimizer"])
         else:
