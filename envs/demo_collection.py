@@ -203,20 +203,17 @@ def _labelled_clean(rows: TensorDict) -> TensorDict:
 
 
 def _iter_episodes(collector):
-    """Complete trajectories from a collector stream, in order (pieces split across batches are joined)."""
+    """Complete trajectories from a collector stream, in order: TorchRL's ``split_trajectories`` cuts each batch at
+    its trajectory ids; the pieces of an episode that spans batches are joined."""
+    from torchrl.collectors.utils import split_trajectories
+
     pending: list[TensorDictBase] = []
     for batch in collector:
-        traj_ids = batch.get(("collector", "traj_ids")).reshape(-1)
-        done = batch.get(("next", "done")).reshape(-1)
-        start = 0
-        for end in range(1, len(traj_ids) + 1):
-            if end == len(traj_ids) or traj_ids[end] != traj_ids[end - 1]:
-                piece = batch[start:end]
-                pending.append(piece)
-                if bool(done[end - 1]):
-                    yield torch.cat(pending, 0) if len(pending) > 1 else pending[0]
-                    pending = []
-                start = end
+        for padded in split_trajectories(batch, trajectory_key=("collector", "traj_ids")):
+            pending.append(padded[padded.get(("collector", "mask"))].exclude(("collector", "mask")))
+            if bool(pending[-1].get(("next", "done"))[-1].all()):
+                yield torch.cat(pending, 0) if len(pending) > 1 else pending[0]
+                pending = []
 
 
 def _make_env(task: str, seed: int, env_kwargs: dict):

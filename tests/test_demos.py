@@ -1,5 +1,6 @@
 """Demonstrations: layout, disk round trip in a fresh process, determinism, cache reuse, corruption, replay."""
 
+import itertools
 import json
 import os
 import subprocess
@@ -71,6 +72,34 @@ def test_next_observation_is_the_next_row(state_demos):
     assert torch.equal(rows["agent_pos"], ep["agent_pos"])
     assert torch.equal(rows["success"], ep["success"])
     assert torch.equal(rows["reward"], ep["reward"])
+
+
+def test_episodes_are_cut_at_trajectory_ids_and_joined_across_collector_batches():
+    """Episodes shorter than a collector batch (CartPole under random actions ends after ~20 steps) come out whole,
+    in order: each is exactly the rows of one trajectory id of the concatenated stream."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import GymEnv
+
+    torch.manual_seed(0)
+    env = GymEnv("CartPole-v1")
+    env.set_seed(0)
+    collector = Collector(env, None, frames_per_batch=32, total_frames=320)
+    batches = [batch.clone() for batch in collector]
+    collector.shutdown()
+    episodes = list(demo_collection._iter_episodes(batches))
+
+    stream = torch.cat(batches, 0)
+    ids = stream["collector", "traj_ids"]
+    finished = ids[stream["next", "done"].reshape(-1)].tolist()  # ids of the trajectories that ended, in order
+    assert len(episodes) == len(finished) >= 8
+    for episode, traj_id in zip(episodes, finished):
+        expected = stream[ids == traj_id]
+        assert set(episode.keys(True, True)) == set(expected.keys(True, True))
+        for key in expected.keys(True, True):
+            assert torch.equal(episode[key], expected[key]), key
+    per_batch = [set(b["collector", "traj_ids"].tolist()) for b in batches]
+    assert any(len(ids_in) >= 3 for ids_in in per_batch)  # several episodes in one batch
+    assert any(a & b for a, b in itertools.pairwise(per_batch))  # and one that spans two batches
 
 
 def test_cache_reuse_does_not_recollect(state_demos, cache, monkeypatch):
