@@ -45,13 +45,18 @@ def check_unet_diffusion_config(cfg) -> None:
 
 
 def make_unet_diffusion_policy(cfg, encoder: ObservationEncoder, action_dim: int) -> DiffusionPolicy:
-    """A :class:`DiffusionPolicy` over ``encoder`` with a :class:`ConditionalUnet1D` noise net, both from ``cfg``."""
+    """A :class:`DiffusionPolicy` over ``encoder`` with a :class:`ConditionalUnet1D` noise net, both from ``cfg``.
+
+    The UNet is built for ``cfg.horizon``: with ``fast_short_conv`` the conv taps that at that length only ever
+    multiply zero padding are not parameters (DP3's horizon 4: 7.0M -> 3.4M quick, 251M -> 85M paper; same init,
+    same outputs). Checkpoints of runs written in the full layout still resume and restore: the checkpoint loader
+    fits their weights, EMA weights and AdamW moments to this layout (``agents/training/checkpoint.py``)."""
     from agents.diffusion_policy import DiffusionPolicy
     from agents.networks.conditional_unet1d import ConditionalUnet1D
 
     net = ConditionalUnet1D(
         action_dim, encoder.out_dim, cfg.diffusion_step_embed_dim, cfg.down_dims, cfg.kernel_size, cfg.n_groups,
-        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level,
+        fast_short_conv=cfg.fast_short_conv, blocks_per_level=cfg.blocks_per_level, horizon=cfg.horizon,
     )
     return DiffusionPolicy(
         encoder, net, action_dim, cfg.horizon, cfg.n_obs_steps, cfg.n_action_steps,
