@@ -119,7 +119,7 @@ def test_warp_of_plane_follows_homography():
     depth = torch.full((H, W), dist)
     uv, z = project_depth_to_camera(depth, k_s, src, k_t, tgt)
     # target-from-source transform X_t = R X_s + t; for n^T X_s = dist: X_t = (R + t n^T / dist) X_s
-    # (the brief's K_t (R - t n^T / d) K_s^-1 is the same matrix for the plane written as n^T X + d = 0)
+    # (the plane homography K_t (R - t n^T / d) K_s^-1 is the same matrix for the plane n^T X + d = 0)
     w2t = torch.linalg.inv(tgt)
     rot, t = w2t[:3, :3], w2t[:3, 3:]
     n = torch.tensor([[0.0, 0.0, 1.0]])

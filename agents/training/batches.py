@@ -17,8 +17,8 @@ different batches.
 
 The simplest way to satisfy it is to make batch ``i`` a pure function of ``(seed, i)``: :class:`StepSeededBatches`
 wraps any ``sample(generator) -> TensorDict`` function that draws all its randomness from the given
-``torch.Generator``. Its state is just the index of the next batch. The window sampler can expose such a method
-(e.g. ``lambda g: sampler.sample(batch_size, generator=g)``).
+``torch.Generator``. Its state is just the index of the next batch. With the window sampler: draw window ids from
+the generator and call ``sampler.batch(ids)``, as ``agents.imitation`` does.
 """
 from __future__ import annotations
 

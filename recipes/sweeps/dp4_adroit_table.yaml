@@ -1,4 +1,4 @@
-# The Adroit comparison (issue 13), DP4 column: door, hammer, pen x 3 seeds on one shared budget (10 expert
+# The README's Adroit comparison, DP4 column: door, hammer, pen x 3 seeds on one shared budget (10 expert
 # demos, full length, with each expert's default DART noise: hammer and door 0.05, pen none; the episode clock as
 # an input; 2000 steps at batch 32; one evaluation at the final step, 20 episodes from eval seed 100000,
 # without videos: a mid-run evaluation costs ~4 min of a ~30 min run on this CPU).
