@@ -32,7 +32,7 @@ import time
 import warnings
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -43,6 +43,9 @@ from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 from agents.env_workers import EnvWorkerHung, WatchedParallelEnv, dead_worker_error, worker_processes
 from agents.training import distributed
 from agents.training.config import EvalConfig
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = ["Evaluator", "best_k_label", "evaluate_policy", "make_shifted_env", "metric_scale", "results_table",
            "summarize_runs"]
@@ -181,7 +184,7 @@ class Evaluator:
             log.debug("closing the failed evaluation env: %s", err)
         self._env = None
 
-    def __enter__(self) -> Evaluator:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -290,7 +293,8 @@ class Evaluator:
 
     @staticmethod
     def _episode_ends(rollout: TensorDictBase) -> list[int]:
-        """Index of each copy's first ``done`` frame (the last frame when the wave cut the episode)."""
+        """Index of each copy's first ``done`` frame (the last frame when the wave cut the episode). Our own, not
+        TorchRL's ``split_trajectories``: only each copy's first episode counts, and that would split and pad the rest."""
         done = rollout.get(("next", "done")).reshape(rollout.shape[0], rollout.shape[1])
         ends = []
         for row in done:

@@ -11,6 +11,8 @@ A frame is the policy's own camera (view 0) re-rendered: on MuJoCo suites from t
 ``intrinsics`` (same pose and field of view; at the policy's size it is the observed ``pixels`` exactly) by a
 second ``MujocoRGBDRenderer`` at the viewing size, so the observations' renderer is untouched; on envs without a MuJoCo model (ManiSkill) or without those keys, the
 step's ``pixels`` upscaled with nearest neighbour. Episodes that are not recorded cost nothing.
+
+Our own, not TorchRL's ``VideoRecorder``: it records a tensordict key (the policy-size ``pixels``) of every episode.
 """
 from __future__ import annotations
 

@@ -8,6 +8,10 @@ A resumed run computes again the steps between its checkpoint and the point wher
 Their JSONL records are replaced (:meth:`RunLogger.drop_records_after`), but wandb cannot take a logged value
 back, so the logger sends wandb only what the earlier processes had not sent: per key, the steps after the last
 one the JSONL recorded for it (an evaluation the earlier process never finished is still sent).
+
+Our own, not TorchRL's loggers: they write no JSONL (``CSVLogger`` writes a CSV file per scalar), and
+``WandbLogger`` would wrap the same ``wandb.init``/``log`` calls, its ``log_video`` wanting moviepy and frame
+tensors, not the MP4 the evaluator wrote.
 """
 from __future__ import annotations
 
@@ -18,11 +22,14 @@ import secrets
 import time
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from agents.training.config import WandbConfig
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
 
 __all__ = ["RunLogger", "drop_records_after", "read_records"]
 
@@ -51,7 +58,7 @@ class RunLogger:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.cfg = cfg or WandbConfig(mode="disabled")
         self.path = self.run_dir / jsonl_name
-        self._file = open(self.path, "a", buffering=1)
+        self._file = open(self.path, "a", buffering=1)  # noqa: SIM115 - kept open for the logger's life
         self._wandb_run = None
         self._wandb_sent: dict[str, int] = {}  # key -> last step an earlier process of this run sent to wandb
         if self.cfg.mode != "disabled":
@@ -113,7 +120,7 @@ class RunLogger:
             self._wandb_run.finish()
             self._wandb_run = None
 
-    def __enter__(self) -> RunLogger:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:
