@@ -73,8 +73,10 @@ class ViewShiftConfig:
             raise ValueError(f"episodes ({self.episodes}) must be a positive multiple of n_envs ({self.n_envs})")
 
 
-def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path) -> dict:
-    """Success at every angle for one run: ``{"run_dir", "agent", "task", "seed", "success": {angle: rate}, ...}``."""
+def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path, taken: set[str] | None = None) -> dict:
+    """Success at every angle for one run: ``{"run_dir", "agent", "task", "seed", "label", "success": {angle: rate},
+    ...}``. Its episodes go to ``out_dir/<label>``, where ``label`` is ``<agent>_<task>_seed<S>``, suffixed ``_2``,
+    ``_3``... when an earlier run of this call (names in ``taken``, updated) had the same one (e.g. an ablation)."""
     from agents.evaluation import Evaluator
     from agents.receding_horizon import RecedingHorizonPolicy
     from agents.restore import restore_policy
@@ -82,10 +84,16 @@ def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path) -> dict:
 
     device = resolve_device(cfg.device)
     policy, run_cfg, env_factory = restore_policy(run_dir, which=cfg.which, device=device)
-    label = f"{run_cfg.agent}_{run_cfg.task.replace('/', '_')}_seed{run_cfg.train.seed}"
+    label = base = f"{run_cfg.agent}_{run_cfg.task.replace('/', '_')}_seed{run_cfg.train.seed}"
+    taken = set() if taken is None else taken
+    for n in range(2, len(taken) + 3):
+        if label not in taken:
+            break
+        label = f"{base}_{n}"
+    taken.add(label)
     max_steps = cfg.max_steps if cfg.max_steps is not None else run_cfg.eval.max_steps
     record = {"run_dir": str(run_dir), "agent": run_cfg.agent, "task": run_cfg.task, "seed": run_cfg.train.seed,
-              "success": {}, "success_any": {}, "return_mean": {}}
+              "label": label, "success": {}, "success_any": {}, "return_mean": {}}
     for angle in cfg.angles:
         eval_cfg = EvalConfig(episodes=cfg.episodes, n_envs=cfg.n_envs, parallel=cfg.parallel, max_steps=max_steps,
                               best_k=1, save_video=cfg.save_video, camera_shift_deg=angle, seed=cfg.seed)
@@ -199,7 +207,8 @@ def main(argv=None) -> dict:
     if cfg.merge:
         records, angles, episodes, seed = merge_results(cfg.merge)
     else:
-        records = [evaluate_run(r, cfg, out_dir) for r in cfg.run_dirs]
+        taken: set[str] = set()
+        records = [evaluate_run(r, cfg, out_dir, taken) for r in cfg.run_dirs]
         angles, episodes, seed = cfg.angles, cfg.episodes, cfg.seed
     groups = group_runs(records, angles)
     result = {"angles": list(angles), "episodes": episodes, "seed": seed, "groups": groups, "runs": records}

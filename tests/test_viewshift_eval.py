@@ -93,7 +93,8 @@ def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, capsys, rl4d_cache):
     diffuview_metaworld.main(["--run_dir", str(run), *TINY, *DIFFUVIEW_TINY])
     assert "FROM SCRATCH" in capsys.readouterr().out  # no --model.pretrained: said clearly
     out = tmp_path / "vs"
-    result = viewshift_eval.main(["--run_dirs", str(run), "--angles", "0", "30", "--episodes", "1",
+    # the same run twice stands for two runs with one label (an ablation of the same agent, task and seed)
+    result = viewshift_eval.main(["--run_dirs", str(run), str(run), "--angles", "0", "30", "--episodes", "1",
                                   "--max_steps", "6", "--out_dir", str(out)])
     saved = json.loads((out / "viewshift.json").read_text())
     assert saved["angles"] == [0.0, 30.0]
@@ -103,8 +104,9 @@ def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, capsys, rl4d_cache):
     assert (out / "viewshift.png").stat().st_size > 1000 and "30°" in (out / "viewshift.md").read_text()
     # each angle wrote its own Evaluator record with the shift it ran under
     shifts = sorted(json.loads(p.read_text())["camera_shift_deg"] for p in out.rglob("eval_*.json"))
-    assert shifts == [0.0, 30.0]
-    assert result["groups"][0]["seeds"] == 1
+    assert shifts == [0.0, 0.0, 30.0, 30.0]  # ...in a folder of its own per run: the second did not overwrite
+    assert [r["label"] for r in saved["runs"]] == [rec["label"], rec["label"] + "_2"]
+    assert result["groups"][0]["seeds"] == 2
 
 
 @pytest.mark.slow
