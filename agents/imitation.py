@@ -4,10 +4,12 @@ The data flows one way::
 
     expert + make_env --collect_demos--> DemoDataset (cached on disk)
         --WindowSampler--> batches [B] --Trainer(loss)--> weights + EMA + checkpoints
-        --Evaluator(Collector over make_env copies, RecedingHorizonPolicy)--> evals.jsonl, GIFs, results table
+        --Evaluator(Collector over make_env copies, RecedingHorizonPolicy)--> evals.jsonl, videos, results table
 
-A recipe only defines its config dataclass (an :class:`ImitationConfig` subclass with a ``model`` field), its
-presets and a ``build_agent(cfg, shapes, action_dim) -> AgentParts`` function, then calls :func:`run_imitation`.
+An agent module defines its run config (an :class:`ImitationConfig` subclass with a ``model`` field) and a
+builder ``(cfg, shapes, action_dim, ...) -> AgentParts``, registered in ``agents/registry.py``; a recipe adds its
+presets per suite and calls ``agents.recipe_runner.run_agent_recipe``, which resolves the config and calls
+:func:`run_imitation`.
 
 Under ``torchrun --nproc_per_node N recipes/<recipe>.py ...`` every rank runs this same function
 (``agents/training/distributed.py``): rank 0 claims the run dir and collects (caches) the demos first, each rank
