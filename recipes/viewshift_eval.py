@@ -86,10 +86,9 @@ def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path, taken: set[s
     policy, run_cfg, env_factory = restore_policy(run_dir, which=cfg.which, device=device)
     label = base = f"{run_cfg.agent}_{run_cfg.task.replace('/', '_')}_seed{run_cfg.train.seed}"
     taken = set() if taken is None else taken
-    for n in range(2, len(taken) + 3):
-        if label not in taken:
-            break
-        label = f"{base}_{n}"
+    n = 2
+    while label in taken:
+        label, n = f"{base}_{n}", n + 1
     taken.add(label)
     max_steps = cfg.max_steps if cfg.max_steps is not None else run_cfg.eval.max_steps
     record = {"run_dir": str(run_dir), "agent": run_cfg.agent, "task": run_cfg.task, "seed": run_cfg.train.seed,

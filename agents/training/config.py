@@ -22,7 +22,7 @@ import dataclasses
 import hashlib
 import json
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -388,35 +388,36 @@ def load_config(config_cls: type[C], path: str | Path) -> C:
     return config_from_dict(config_cls, data)
 
 
-def fingerprint_items(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    """Flat ``{"train.lr": 1e-4, ...}`` of the fields that define what a run computes (runtime fields dropped)."""
-    out: dict[str, Any] = {}
-    for f in dataclasses.fields(cfg):
-        if not f.metadata.get("fingerprint", True):
-            continue
-        value = getattr(cfg, f.name)
-        key = f"{prefix}{f.name}"
-        if dataclasses.is_dataclass(value):
-            out.update(fingerprint_items(value, prefix=f"{key}."))
-        else:
-            out[key] = json.loads(json.dumps(value, default=str))
-    return out
-
-
-def fingerprint_defaults(cfg: Any, prefix: str = "") -> dict[str, Any]:
-    """``{"model.global_condition": True, ...}``: each fingerprinted field's *class default* (fields without one are
-    left out). Lets a checkpoint written before a field existed resume when the field is at its default."""
-    out: dict[str, Any] = {}
+def _fingerprinted_leaves(cfg: Any, prefix: str = "") -> Iterator[tuple[str, dataclasses.Field, Any]]:
+    """``(dotted key, field, value)`` of every fingerprinted non-dataclass field, nested configs walked through."""
     for f in dataclasses.fields(cfg):
         if not f.metadata.get("fingerprint", True):
             continue
         key, value = f"{prefix}{f.name}", getattr(cfg, f.name)
         if dataclasses.is_dataclass(value):
-            out.update(fingerprint_defaults(value, prefix=f"{key}."))
-        elif f.default is not dataclasses.MISSING:
-            out[key] = json.loads(json.dumps(f.default, default=str))
+            yield from _fingerprinted_leaves(value, prefix=f"{key}.")
+        else:
+            yield key, f, value
+
+
+def _as_json(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def fingerprint_items(cfg: Any) -> dict[str, Any]:
+    """Flat ``{"train.lr": 1e-4, ...}`` of the fields that define what a run computes (runtime fields dropped)."""
+    return {key: _as_json(value) for key, _, value in _fingerprinted_leaves(cfg)}
+
+
+def fingerprint_defaults(cfg: Any) -> dict[str, Any]:
+    """``{"model.global_condition": True, ...}``: each fingerprinted field's *class default* (fields without one are
+    left out). Lets a checkpoint written before a field existed resume when the field is at its default."""
+    out: dict[str, Any] = {}
+    for key, f, _ in _fingerprinted_leaves(cfg):
+        if f.default is not dataclasses.MISSING:
+            out[key] = _as_json(f.default)
         elif f.default_factory is not dataclasses.MISSING:
-            out[key] = json.loads(json.dumps(f.default_factory(), default=str))
+            out[key] = _as_json(f.default_factory())
     return out
 
 
