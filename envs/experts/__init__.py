@@ -1,8 +1,9 @@
 """Scripted experts that read privileged simulator state (see ``docs/CONVENTIONS.md``, "Experts").
 
 ``make_expert(task_name, env)`` builds a TorchRL policy for an env from ``envs.make_env``. The per-family expert
-modules (``metaworld``, ``adroit``, ``maniskill``, ``dmc``) register their factories when imported; they are imported
-lazily, on the first ``make_expert``/``registered_experts`` call, so importing ``envs.experts`` stays cheap.
+modules (``metaworld``, ``adroit``, ``maniskill``, ``dmc``, ``dmc_learned``: SAC-trained, cached) register their
+factories when imported; they are imported lazily, on the first ``make_expert``/``registered_experts`` call, so
+importing ``envs.experts`` stays cheap.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ __all__ = [
 # Modules that register the built-in experts (imported on the first ``make_expert``/``registered_experts`` call).
 _BUILTIN_EXPERT_MODULES = (
     "envs.experts.metaworld", "envs.experts.adroit", "envs.experts.maniskill", "envs.experts.dmc",
+    "envs.experts.dmc_learned",
 )
 _loaded = False
 

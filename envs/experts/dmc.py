@@ -9,8 +9,8 @@
 
 Both read privileged state through the ``DMCSim`` handle (``sim.model`` / ``sim.data``: raw mujoco structs) and
 return actions in ``[-1, 1]`` (dm_control's own action range). No randomness: ``seed`` is unused.
-The other registered dm_control tasks (finger, ball_in_cup) have no expert yet (issue 20: a TorchRL-SAC-trained
-state expert is planned for them).
+finger-turn_easy and ball_in_cup-catch get state experts trained with TorchRL's SAC instead
+(``envs/experts/dmc_learned.py``, ``recipes/train_state_expert.py``).
 """
 
 from __future__ import annotations
