@@ -95,21 +95,13 @@ def test_bad_observations_are_one_clear_error(rollout):
     assert deployed._state is None  # nothing was half-updated by the refused calls
 
 
-TINY = [
-    "--task", "reach-v3", "--data.num_demos", "1", "--data.image_size", "24", "24", "--data.num_points", "64",
-    "--train.steps", "2", "--train.warmup_steps", "1", "--train.batch_size", "4", "--train.eval_every", "0",
-    "--train.checkpoint_every", "2", "--train.progress_bar", "False",
-    "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "6", "--wandb.mode", "disabled",
-]
-
 
 @pytest.mark.slow
-def test_load_policy_and_serve_a_trained_run(tmp_path, capsys, rl4d_cache):
+def test_load_policy_and_serve_a_trained_run(capsys, tiny_dp3_run):
     from agents import load_policy  # the package-level export
-    from recipes import dp3_metaworld, serve_policy
+    from recipes import serve_policy
 
-    run = tmp_path / "dp3"
-    dp3_metaworld.main(["--run_dir", str(run), *TINY])
+    run = tiny_dp3_run[0]
     deployed = load_policy(run)
     assert deployed.config.agent == "dp3" and deployed.point_cloud_fn is not None
     assert deployed.max_episode_steps > 0 and json.loads((run / "config.json").read_text())["agent"] == "dp3"

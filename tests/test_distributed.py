@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 from _distributed_toys import build, preset
+from _tiny_runs import tiny_recipe_args
 from _training_toys import make_batches
 
 from agents.training import Trainer
@@ -194,10 +195,7 @@ def test_two_ranks_split_the_evaluation_episodes_and_rank_zero_gathers(tmp_path)
 def test_the_readme_command_trains_a_recipe_on_two_processes(tmp_path, rl4d_cache):
     """``torchrun --nproc_per_node 2 recipes/dp3_metaworld.py`` at tiny sizes: demos, DDP steps, a split evaluation."""
     run = tmp_path / "run"
-    args = ["--task", "reach-v3", "--run_dir", str(run), "--data.num_demos", "2", "--data.num_points", "64",
-            "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.eval_every", "0",
-            "--train.checkpoint_every", "2", "--train.progress_bar", "False", "--train.num_threads", "1", "--eval.episodes", "2",
-            "--eval.best_k", "1", "--eval.max_steps", "10", "--eval.save_video", "False", "--wandb.mode", "disabled"]
+    args = [*tiny_recipe_args(run, eval_steps=10, episodes=2), "--eval.save_video", "False"]
     done = _torchrun(*args, script=Path(__file__).parents[1] / "recipes" / "dp3_metaworld.py", timeout=1500)
     assert done.returncode == 0, done.stderr[-3000:]
     evals = [json.loads(line) for line in (run / "evals.jsonl").read_text().splitlines()]

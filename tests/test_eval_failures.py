@@ -100,7 +100,7 @@ def test_a_killed_parallel_env_worker_is_one_line_and_the_run_resumes(tmp_path, 
     assert line.startswith("error: evaluation at step 10 (wave 1 of 1) stopped: env worker 1 (pid "), line
     assert "was killed by SIGKILL" in line and "step_00000010 (step 10) is saved" in line, line
     assert line.endswith("python recipes/toy.py --run_dir x --resume"), line
-    with _evaluator(parallel=True) as ev:
+    with _evaluator() as ev:  # serial: the resume is what is tested here, not a second start of workers
         assert _trainer(run, ev, resume=True).fit()["step"] == 20
     assert _eval_steps(run) == [10, 20]
 

@@ -4,24 +4,18 @@ episode through a Collector, and the results files a user reads."""
 import json
 
 import pytest
-
-
-def _tiny_args(run_dir, task):
-    return [
-        "--task", task, "--run_dir", str(run_dir),
-        "--data.num_demos", "2", "--data.image_size", "40", "40", "--data.num_points", "64",
-        "--train.steps", "4", "--train.warmup_steps", "1", "--train.batch_size", "8", "--train.eval_every", "0",
-        "--train.checkpoint_every", "2", "--train.progress_bar", "False", "--train.num_threads", "1",
-        "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "12", "--wandb.mode", "disabled",
-    ]
+from _tiny_runs import tiny_recipe_args
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("recipe", ["dp3_metaworld", "dp_metaworld"])
-def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, rl4d_cache):
-    module = __import__(f"recipes.{recipe}", fromlist=["main"])
-    run_dir = tmp_path / "run"
-    summary = module.main(_tiny_args(run_dir, "reach-v3"))
+def test_recipe_trains_evaluates_and_writes_results(recipe, tmp_path, rl4d_cache, request):
+    if recipe == "dp3_metaworld":  # the session's shared tiny DP3 run is exactly this command
+        run_dir, summary = request.getfixturevalue("tiny_dp3_run")
+    else:
+        module = __import__(f"recipes.{recipe}", fromlist=["main"])
+        run_dir = tmp_path / "run"
+        summary = module.main(tiny_recipe_args(run_dir))
 
     group = summary["groups"][0]
     assert group["task"] == "metaworld/reach-v3"
@@ -39,7 +33,7 @@ def test_dp3_resume_continues_a_finished_run_without_retraining(tmp_path, rl4d_c
     from recipes import dp3_adroit
 
     run_dir = tmp_path / "run"
-    args = _tiny_args(run_dir, "relocate")
+    args = tiny_recipe_args(run_dir, "relocate")
     first = dp3_adroit.main(args)
     again = dp3_adroit.main(args + ["--resume"])
     assert again["runs"][0]["final_step"] == first["runs"][0]["final_step"] == 4
@@ -67,7 +61,7 @@ def test_data_max_attempts_reaches_demo_collection(tmp_path, monkeypatch):
 
     monkeypatch.setattr(envs.demos, "collect_demos", fake_collect)
     with pytest.raises(KeyboardInterrupt):
-        dp3_metaworld.main(_tiny_args(tmp_path / "run", "reach-v3") + ["--data.max_attempts", "7"])
+        dp3_metaworld.main(tiny_recipe_args(tmp_path / "run") + ["--data.max_attempts", "7"])
     assert seen["max_attempts"] == 7
     with pytest.raises(ValueError, match="max_attempts"):
         DataConfig(num_demos=5, max_attempts=3)

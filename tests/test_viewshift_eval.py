@@ -5,6 +5,7 @@ import json
 
 import pytest
 import torch
+from _tiny_runs import tiny_recipe_args
 
 torch.set_num_threads(1)
 
@@ -73,12 +74,7 @@ def test_merge_combines_earlier_evaluations_and_refuses_different_episodes(tmp_p
         viewshift_eval.main(["--merge", a, str(tmp_path / "all"), "--out_dir", str(tmp_path / "bad")])
 
 
-TINY = [
-    "--task", "reach-v3", "--data.num_demos", "1", "--data.image_size", "24", "24", "--data.num_points", "64",
-    "--train.steps", "2", "--train.warmup_steps", "1", "--train.batch_size", "4", "--train.eval_every", "0",
-    "--train.checkpoint_every", "2", "--train.progress_bar", "False",
-    "--eval.episodes", "1", "--eval.best_k", "1", "--eval.max_steps", "6", "--wandb.mode", "disabled",
-]
+TINY = tiny_recipe_args(None, demos=1, image=24, steps=2, batch=4, eval_steps=6)
 DIFFUVIEW_TINY = [
     "--model.text_encoder", "hash", "--model.backbone.image_size", "16", "16", "--model.backbone.latent_resolution",
     "16", "--model.width", "32", "--model.depth", "2", "--model.qformer_dim", "32", "--model.num_queries", "4",
@@ -110,13 +106,14 @@ def test_viewshift_eval_on_a_tiny_diffuview_run(tmp_path, capsys, rl4d_cache):
 
 
 @pytest.mark.slow
-def test_restore_rebuilds_the_trained_dp3_policy(tmp_path, rl4d_cache):
+def test_restore_rebuilds_the_trained_dp3_policy(tmp_path, tiny_dp3_run):
+    import shutil
+
     from agents.restore import restore_policy
     from agents.training.checkpoint import load_weights
-    from recipes import dp3_metaworld
 
     run = tmp_path / "dp3"
-    dp3_metaworld.main(["--run_dir", str(run), *TINY])
+    shutil.copytree(tiny_dp3_run[0], run)  # the shared run stays as trained
     config = json.loads((run / "config.json").read_text())
     config["_config_class"] = "__main__.DP3MetaWorldConfig"  # as written by `python recipes/dp3_metaworld.py`
     (run / "config.json").write_text(json.dumps(config))
