@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.evaluation import _dotted, _read_evals
+from agents.run_variants import check_one_variant, read_run_config
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,9 @@ def compare_agents(runs: Sequence[RunEpisodes], agent_a: str, agent_b: str, n_bo
         if not ra or not rb:
             missing = agent_a if not ra else agent_b
             raise ValueError(f"no {missing} run on {task}: both agents need runs on every task compared")
+        for agent, group in ((agent_a, ra), (agent_b, rb)):  # an ablation is not a seed of its baseline
+            check_one_variant([read_run_config(r.run_dir) for r in group], [r.run_dir for r in group],
+                              f"{agent} on {task}")
         eps = common_episode_seeds([*ra, *rb])
         a, b = _outcome_matrix(ra, eps), _outcome_matrix(rb, eps)
         per_task.append((a, b))

@@ -41,6 +41,7 @@ from torch import nn
 from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 
 from agents.env_workers import EnvWorkerHung, WatchedParallelEnv, dead_worker_error, worker_processes
+from agents.run_variants import variant_labels
 from agents.training import distributed
 from agents.training.config import EvalConfig
 
@@ -397,18 +398,20 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
     """Final and best-K-mean ``metric`` per run and per group across seeds; writes results.json / results.md.
 
     Each run dir needs ``evals.jsonl`` and ``config.json`` (the trainer writes both). A group is the tuple of
-    ``group_keys`` read from the run config (dotted keys allowed, e.g. ``eval.camera_shift_deg``); the seed is
-    ``train.seed``. Std is the sample std over seeds (0 for one seed). Wall time (demos + training +
+    ``group_keys`` read from the run config (dotted keys allowed, e.g. ``eval.camera_shift_deg``), split further
+    into variants when its runs differ in another setting (``agents.run_variants``: each group's ``variant`` names
+    them, ``""`` when its runs agree); the seed is ``train.seed``. Std is the sample std over seeds (0 for one seed). Wall time (demos + training +
     evaluation) comes from each run's ``run_summary.json`` when it has one.
     """
     if best_k < 1:
         raise ValueError(f"best_k must be >= 1, got {best_k}")
-    runs = []
+    runs, configs = [], []
     for rd in map(Path, run_dirs):
         cfg_path = rd / "config.json"
         if not cfg_path.exists():
             raise FileNotFoundError(f"{rd} has no config.json")
         cfg = json.loads(cfg_path.read_text())
+        configs.append(cfg)
         evals = _read_evals(rd)
         if not evals or metric not in evals[-1]:
             raise KeyError(f"{rd}/evals.jsonl has no {metric!r}; keys: {sorted(evals[-1]) if evals else []}")
@@ -427,16 +430,21 @@ def summarize_runs(run_dirs: Iterable[str | Path], out_dir: str | Path | None = 
             "final_step": int(evals[-1]["step"]),
             "wall_s": float(sum(timings.values())) if timings else None,
         })
-    groups: dict[tuple, list[dict]] = {}
-    for r in runs:
-        groups.setdefault(tuple(r["group"].values()), []).append(r)
+    by_keys: dict[tuple, list[int]] = {}
+    for i, r in enumerate(runs):
+        by_keys.setdefault(tuple(r["group"].values()), []).append(i)
+    groups: dict[tuple, list[dict]] = {}  # a group's runs that differ in a setting are split into its variants
+    for key, idx in by_keys.items():
+        for i, label in zip(idx, variant_labels([configs[i] for i in idx])):
+            runs[i]["variant"] = label
+            groups.setdefault((*key, label), []).append(runs[i])
     summary = []
-    for key, members in groups.items():
+    for (*key, variant), members in groups.items():
         f_mean, f_std = _mean_std([m["final"] for m in members])
         b_mean, b_std = _mean_std([m["best_k_mean"] for m in members])
         walls = [m["wall_s"] for m in members if m["wall_s"] is not None]
         summary.append({
-            **dict(zip(group_keys, key)), "seeds": [m["seed"] for m in members],
+            **dict(zip(group_keys, key)), "variant": variant, "seeds": [m["seed"] for m in members],
             "final_mean": f_mean, "final_std": f_std, "best_k_mean": b_mean, "best_k_std": b_std,
             "per_seed_final": [m["final"] for m in members],
             "per_seed_best_k": [m["best_k_mean"] for m in members],
@@ -478,7 +486,9 @@ def results_table(result: Mapping[str, Any]) -> str:
     groups = result["groups"]
     if not groups:
         return "(no runs)"
-    keys = [k for k in groups[0] if k not in _SUMMARY_FIELDS]
+    keys = [k for k in groups[0] if k not in _SUMMARY_FIELDS and k != "variant"]
+    if any(g.get("variant") for g in groups):
+        keys.append("variant")
     wall = any(g.get("wall_min_mean") is not None for g in groups)
     factor, unit_name = metric_scale(result["metric"])
     unit = f" ({unit_name})" if unit_name else ""
@@ -489,7 +499,7 @@ def results_table(result: Mapping[str, Any]) -> str:
     for g in groups:
         fmt = lambda x: f"{factor * x:.1f}"
         cells = [
-            *(str(g[c]) for c in keys), str(len(g["seeds"])),
+            *(str(g.get(c, "")) for c in keys), str(len(g["seeds"])),
             f"{fmt(g['final_mean'])} ± {fmt(g['final_std'])}", f"{fmt(g['best_k_mean'])} ± {fmt(g['best_k_std'])}",
             ", ".join(fmt(v) for v in g["per_seed_final"]),
         ]

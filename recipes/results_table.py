@@ -20,6 +20,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.evaluation import metric_scale, results_table, summarize_runs
+from agents.run_variants import row_name
 
 
 def plot_groups(result: dict, path: str | Path) -> Path:
@@ -36,12 +37,12 @@ def plot_groups(result: dict, path: str | Path) -> Path:
     groups = result["groups"]
     factor, unit = metric_scale(result["metric"])
     tasks = sorted({g["task"] for g in groups})
-    agents = sorted({g["agent"] for g in groups})
+    agents = sorted({row_name(g) for g in groups})
     width = 0.8 / len(agents)
     fig, ax = plt.subplots(figsize=(1.6 + 1.6 * len(tasks), 3.4), dpi=120)
     for i, agent in enumerate(agents):
         for j, task in enumerate(tasks):
-            g = next((g for g in groups if g["agent"] == agent and g["task"] == task), None)
+            g = next((g for g in groups if row_name(g) == agent and g["task"] == task), None)
             if g is None:
                 continue
             x = j + (i - (len(agents) - 1) / 2) * width

@@ -28,6 +28,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import torch
 
+from agents.run_variants import read_run_config, row_name, variant_labels
+
 
 @dataclass
 class ViewShiftConfig:
@@ -133,19 +135,25 @@ def merge_results(paths: tuple[str, ...]) -> tuple[list[dict], tuple[float, ...]
 
 
 def group_runs(records: list[dict], angles) -> list[dict]:
-    """Mean and sample std over seeds per (agent, task)."""
-    groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    """Mean and sample std over seeds per (agent, task, variant): runs of one agent and task that differ in another
+    setting (an ablation beside its baseline, ``agents.run_variants``) get a row each, ``variant`` naming it."""
+    by_agent_task: dict[tuple[str, str], list[dict]] = defaultdict(list)
     for r in records:
-        groups[(r["agent"], r["task"])].append(r)
+        by_agent_task[(r["agent"], r["task"])].append(r)
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for (agent, task), runs in by_agent_task.items():
+        for r, label in zip(runs, variant_labels([read_run_config(r["run_dir"]) for r in runs])):
+            groups[(agent, task, label)].append(r)
     out = []
-    for (agent, task), runs in groups.items():
+    for (agent, task, variant), runs in groups.items():
         mean, std = {}, {}
         for a in angles:
             vals = np.array([r["success"][f"{a:g}"] for r in runs], dtype=float)
             mean[f"{a:g}"] = float(vals.mean())
             std[f"{a:g}"] = float(vals.std(ddof=1)) if len(vals) > 1 else 0.0
         avg = float(np.mean(list(mean.values())))
-        out.append({"agent": agent, "task": task, "seeds": len(runs), "mean": mean, "std": std, "average": avg})
+        out.append({"agent": agent, "task": task, "variant": variant, "seeds": len(runs), "mean": mean, "std": std,
+                    "average": avg})
     return out
 
 
@@ -156,7 +164,7 @@ def markdown(records: list[dict], groups: list[dict], angles, episodes: int) -> 
              "|---|---|---|" + "---|" * (len(cols) + 1)]
     for g in groups:
         cells = [f"{g['mean'][f'{a:g}']:.2f} ± {g['std'][f'{a:g}']:.2f}" for a in angles]
-        lines.append(f"| {g['agent']} | {g['task']} | {g['seeds']} | " + " | ".join(cells) + f" | {g['average']:.2f} |")
+        lines.append(f"| {row_name(g)} | {g['task']} | {g['seeds']} | " + " | ".join(cells) + f" | {g['average']:.2f} |")
     lines += ["", "Per run:", "", "| run | agent | seed | " + " | ".join(cols) + " |",
               "|---|---|---|" + "---|" * len(cols)]
     for r in records:
@@ -175,7 +183,7 @@ def plot(groups: list[dict], angles, path: Path) -> Path:
     from common.figures import save_figure
 
     tasks = list(dict.fromkeys(g["task"] for g in groups))
-    agents = list(dict.fromkeys(g["agent"] for g in groups))
+    agents = list(dict.fromkeys(row_name(g) for g in groups))
     fig, axes = plt.subplots(1, len(tasks), figsize=(1.0 + 3.6 * len(tasks), 3.6), dpi=120, squeeze=False,
                              sharey=True)
     for ax, task in zip(axes[0], tasks):
@@ -183,8 +191,8 @@ def plot(groups: list[dict], angles, path: Path) -> Path:
             mean = [g["mean"][f"{a:g}"] for a in angles]
             std = [g["std"][f"{a:g}"] for a in angles]
             ax.errorbar(angles, mean, yerr=std if g["seeds"] > 1 else None, marker="o", capsize=3,
-                        color=f"C{agents.index(g['agent'])}",
-                        label=f"{g['agent']} ({g['seeds']} seed{'s' * (g['seeds'] > 1)})")
+                        color=f"C{agents.index(row_name(g))}",
+                        label=f"{row_name(g)} ({g['seeds']} seed{'s' * (g['seeds'] > 1)})")
         ax.set_title(task.split("/")[-1], fontsize=9)
         ax.set_xlabel("camera rotation about the vertical axis (deg)", fontsize=8)
         ax.set_ylim(-0.03, 1.03)

@@ -90,3 +90,16 @@ def test_runs_on_other_episodes_or_a_missing_agent_are_one_line_errors(tmp_path,
     assert "evaluated on other episodes" in capsys.readouterr().err
     assert compare_main([str(a), "--a", "dp4", "--b", "dp3"]) == 2
     assert "no dp3 run on adroit/hammer" in capsys.readouterr().err
+
+
+def test_an_ablation_is_not_pooled_with_its_baseline(tmp_path, capsys):
+    base = [_write_run(tmp_path, a, "adroit/door", s, [1, 0]) for a in ("dp4", "dp3") for s in (0, 1)]
+    ablation = _write_run(tmp_path / "ablation", "dp4", "adroit/door", 2, [0, 0])
+    cfg = json.loads((ablation / "config.json").read_text())
+    (ablation / "config.json").write_text(json.dumps({**cfg, "model": {"world_model": "none"}}))
+    for rd in base:  # the baseline runs record the default
+        cfg = json.loads((rd / "config.json").read_text())
+        (rd / "config.json").write_text(json.dumps({**cfg, "model": {"world_model": "rgbd_dynamics"}}))
+    assert compare_main([*map(str, base), str(ablation), "--a", "dp4", "--b", "dp3"]) == 2
+    assert "the runs of dp4 on adroit/door differ in model.world_model" in capsys.readouterr().err
+    assert compare_main([*map(str, base), "--a", "dp4", "--b", "dp3"]) in (0, None)
