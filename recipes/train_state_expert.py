@@ -18,15 +18,20 @@ Data flow::
 The defaults of ``--task T`` are the config T's registered expert is trained with (``EXPERT_CONFIGS``), so the
 command without other flags writes the folder ``make_expert`` opens. A cached expert with the same fingerprint is
 reused (its report printed); a damaged one is one error line, replaced only with ``--rebuild True``.
-``--time_limit_s`` stops training early and caches the expert under the config of the steps actually trained
-(``sac.env_steps`` = steps done: the same computation as a run configured that way), so it never claims more.
+``--time_limit_s``, Ctrl-C or SIGTERM stop training at the end of the current batch and cache the expert under the
+config of the steps actually trained (``sac.env_steps`` = steps done: the same computation as a run configured that
+way), so it never claims more (a second Ctrl-C aborts). The expert is cached before the final report runs; a cached
+expert without one gets it when the command is run again.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import signal
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -179,6 +184,35 @@ def final_report(task: str, controller, episodes: int, seed: int) -> dict[str, A
 
 
 # ------------------------------------------------------------------------------------------------------- training
+@contextlib.contextmanager
+def stop_requests() -> Iterator[dict[str, str]]:
+    """While inside: the first SIGINT (Ctrl-C) or SIGTERM sets ``requests["signal"]`` instead of stopping the
+    process, so the training loop can finish its batch and cache what it trained; a second one stops as usual."""
+    requests: dict[str, str] = {}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum, frame):
+        if requests:  # the second request: restore and stop now
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+            raise KeyboardInterrupt
+        requests["signal"] = signal.Signals(signum).name
+
+    installed = False
+    try:
+        for sig in previous:
+            signal.signal(sig, handler)
+        installed = True
+    except ValueError:  # not the main thread: no signal handling, the loop runs as usual
+        pass
+    try:
+        yield requests
+    finally:
+        if installed:
+            for sig, old in previous.items():
+                signal.signal(sig, old)
+
+
 def train(cfg: TrainStateExpertConfig) -> tuple[Any, list[str], int, int, dict[str, Any]]:
     """SAC on the state env; returns ``(actor, obs_keys, obs_dim, action_dim, report)`` where ``report`` holds the
     env and gradient steps done, the training wall time and the periodic evaluations."""
@@ -214,7 +248,9 @@ def train(cfg: TrainStateExpertConfig) -> tuple[Any, list[str], int, int, dict[s
     frames, grad_steps, evals, last = 0, 0, [], {}
     bar = tqdm(total=sac.env_steps, desc=f"SAC {cfg.task}", disable=not cfg.progress_bar, mininterval=5.0)
     t0 = time.perf_counter()
-    try:
+    with contextlib.ExitStack() as stack:
+        stop = stack.enter_context(stop_requests())
+        stack.callback(_close, bar, collector, env, eval_env)
         for batch in collector:
             buffer.extend(batch.reshape(-1))
             frames += batch.numel()
@@ -237,27 +273,31 @@ def train(cfg: TrainStateExpertConfig) -> tuple[Any, list[str], int, int, dict[s
                           f"fresh episodes, return {result['mean_return']:.1f}")
             bar.update(batch.numel())
             bar.set_postfix(last)
-            if cfg.time_limit_s is not None and time.perf_counter() - t0 > cfg.time_limit_s and frames < sac.env_steps:
-                bar.write(f"[rl4d] time limit {cfg.time_limit_s:.0f} s reached after {frames} env steps: caching "
-                          f"the expert as --sac.env_steps {frames}")
+            timed_out = cfg.time_limit_s is not None and time.perf_counter() - t0 > cfg.time_limit_s
+            if (timed_out or stop) and frames < sac.env_steps:
+                why = stop.get("signal") or f"time limit {cfg.time_limit_s:.0f} s"
+                bar.write(f"[rl4d] {why}: stopping after {frames} env steps; caching the expert as "
+                          f"--sac.env_steps {frames}")
                 break
-    finally:
-        bar.close()
-        collector.shutdown()
-        env.close()
-        eval_env.close()
     report = {"env_steps": frames, "gradient_steps": grad_steps, "train_wall_s": round(time.perf_counter() - t0, 1),
               "evals": evals}
     return actor.eval(), obs_keys, obs_dim, action_dim, report
 
 
+def _close(bar, collector, *envs) -> None:
+    bar.close()
+    collector.shutdown()
+    for env in envs:
+        env.close()
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     from envs.experts.dmc_learned import (
-        SACExpert,
         SACStateController,
         expert_folder,
         load_sac_expert,
         save_sac_expert,
+        update_expert_report,
     )
     from envs.tasks import get_task
 
@@ -266,25 +306,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         raise ConfigError(f"state experts are trained on dm_control tasks (dmc/...) only, got {cfg.task!r}")
     if cfg.num_threads is not None:
         torch.set_num_threads(cfg.num_threads)
-    folder = expert_folder(cfg.task, cfg.sac, cfg.cache_dir)
-    if folder.exists() and not cfg.rebuild:
-        expert = load_sac_expert(cfg.task, cfg.sac, cfg.cache_dir)  # damaged: one error line, no retraining
-        print(f"[rl4d] cached expert {folder} reused (--rebuild True trains it again)")
-        _print_report(cfg.task, expert.metadata["report"], folder)
-        return expert.metadata["report"]
-    actor, obs_keys, obs_dim, action_dim, report = train(cfg)
     sac = cfg.sac
-    if report["env_steps"] < sac.env_steps:  # stopped by time_limit_s: name the folder after what was trained
-        sac = dataclasses.replace(sac, env_steps=report["env_steps"])
-        if sac.random_frames >= sac.env_steps:
-            raise ConfigError(f"time_limit_s stopped training after {sac.env_steps} env steps, before any "
-                              f"gradient step (sac.random_frames = {sac.random_frames}); nothing was cached")
-    metadata = {"obs_keys": obs_keys, "obs_dim": obs_dim, "action_dim": action_dim}
-    if cfg.final_episodes:
-        controller = SACStateController(SACExpert(actor, metadata, folder))
-        report.update(final_report(cfg.task, controller, cfg.final_episodes, cfg.final_seed))
-    folder = save_sac_expert(cfg.task, sac, actor, obs_keys, obs_dim, action_dim, report, cfg.cache_dir)
-    load_sac_expert(cfg.task, sac, cfg.cache_dir)  # what was written reads back and verifies
+    folder = expert_folder(cfg.task, sac, cfg.cache_dir)
+    if folder.exists() and not cfg.rebuild:
+        expert = load_sac_expert(cfg.task, sac, cfg.cache_dir)  # damaged: one error line, no retraining
+        print(f"[rl4d] cached expert {folder} reused (--rebuild True trains it again)")
+        report = expert.metadata["report"]
+    else:
+        actor, obs_keys, obs_dim, action_dim, report = train(cfg)
+        if report["env_steps"] < sac.env_steps:  # stopped early: name the folder after what was trained
+            sac = dataclasses.replace(sac, env_steps=report["env_steps"])
+            if sac.random_frames >= sac.env_steps:
+                raise ConfigError(f"training stopped after {sac.env_steps} env steps, before any gradient step "
+                                  f"(sac.random_frames = {sac.random_frames}); nothing was cached")
+        folder = save_sac_expert(cfg.task, sac, actor, obs_keys, obs_dim, action_dim, report, cfg.cache_dir)
+        expert = load_sac_expert(cfg.task, sac, cfg.cache_dir)  # what was written reads back and verifies
+    if cfg.final_episodes and "final_success_rate" not in report:
+        report = {**report, **final_report(cfg.task, SACStateController(expert), cfg.final_episodes,
+                                           cfg.final_seed)}
+        update_expert_report(cfg.task, sac, report, cfg.cache_dir)
     _print_report(cfg.task, report, folder)
     return report
 

@@ -76,6 +76,38 @@ def test_a_short_sac_run_writes_an_expert_that_loads_and_drives_the_rl4d_sim(tmp
     assert main(_tiny_flags(tmp_path)) == report
 
 
+@pytest.mark.slow  # ~3 s of CPU (100 SAC updates), a minute of wall time on the loaded cores
+def test_a_stopped_run_is_cached_under_the_steps_it_trained(tmp_path):
+    """``--time_limit_s`` (like Ctrl-C / SIGTERM) ends training after the current batch; the folder is the one of
+    ``--sac.env_steps <steps done>``, never the longer config's."""
+    import dataclasses
+
+    from recipes.train_state_expert import main
+
+    flags = _tiny_flags(tmp_path) + ["--sac.random_frames", "0", "--time_limit_s", "1e-6", "--eval_every", "0",
+                                     "--final_episodes", "0"]
+    report = main(flags)
+    assert report["env_steps"] == 100 and report["gradient_steps"] == 100
+    trained = dataclasses.replace(TINY, random_frames=0, env_steps=100)
+    assert load_sac_expert(CUP, trained, tmp_path).metadata["report"] == report
+    assert not expert_folder(CUP, dataclasses.replace(TINY, random_frames=0), tmp_path).exists()
+
+
+def test_stop_requests_turn_the_first_signal_into_a_flag_and_the_second_into_an_interrupt():
+    import os
+    import signal
+
+    from recipes.train_state_expert import stop_requests
+
+    before = signal.getsignal(signal.SIGTERM)
+    with stop_requests() as requests:
+        os.kill(os.getpid(), signal.SIGTERM)
+        assert requests == {"signal": "SIGTERM"}
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
 @pytest.mark.parametrize("task", [CUP, "dmc/finger-turn_easy"])
 def test_the_observation_rebuilt_from_physics_equals_dmcontrolenv(task):
     """rl4d's DMCSim and the trainer's DMControlEnv started from the same seed and given the same actions: the

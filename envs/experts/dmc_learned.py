@@ -12,7 +12,7 @@ it. This module holds what both sides share, so that the expert and its trainer 
   ``DMControlEnv`` + ``DoubleToFloat`` + ``CatTensors(sort=False)`` gives the trainer (``tests/test_state_expert.py``
   checks equality on a reset and a few steps);
 * :func:`build_sac_actor` -- the actor network (MLP -> ``NormalParamExtractor`` -> ``TanhNormal`` on ``[-1, 1]``);
-* :func:`save_sac_expert` / :func:`load_sac_expert` -- the cache folder ``<root>/<task>/<fingerprint>/`` with
+* :func:`save_sac_expert` / :func:`load_sac_expert` (/ :func:`update_expert_report`) -- the cache folder ``<root>/<task>/<fingerprint>/`` with
   ``actor.pt`` (state dict) and ``metadata.json`` (task, config, fingerprint, observation keys, dims, SHA-256 of
   ``actor.pt``, the training report). Loading checks all of it; a missing folder says the exact training command,
   a damaged or mismatching one is one ``CacheError`` line (the recipes print it), never silently replaced.
@@ -26,6 +26,7 @@ import dataclasses
 import datetime
 import hashlib
 import io
+import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,6 +37,7 @@ import torch
 from torch import nn
 
 from envs.cache_files import (
+    METADATA_FILE,
     DamagedCacheError,
     MissingCacheFileError,
     cache_write,
@@ -63,6 +65,7 @@ __all__ = [
     "save_sac_expert",
     "state_observation",
     "train_command",
+    "update_expert_report",
 ]
 
 FORMAT_VERSION = 1
@@ -263,9 +266,9 @@ def load_sac_expert(task: str, cfg: SACExpertConfig, cache_dir: str | os.PathLik
     try:
         recorded = SACExpertConfig(**{k: tuple(v) if k == "hidden" else v for k, v in metadata["config"].items()})
     except (TypeError, ValueError) as err:
-        raise DamagedCacheError(f"expert metadata {path / 'metadata.json'}: config unreadable ({err}); {hint}") from err
+        raise DamagedCacheError(f"expert metadata {path / METADATA_FILE}: config unreadable ({err}); {hint}") from err
     if recorded != cfg:
-        raise DamagedCacheError(f"expert metadata {path / 'metadata.json'}: its config differs from the one its "
+        raise DamagedCacheError(f"expert metadata {path / METADATA_FILE}: its config differs from the one its "
                                 f"folder name says ({recorded} vs {cfg}); {hint}")
     actor_file = path / ACTOR_FILE
     if not actor_file.is_file():
@@ -282,6 +285,17 @@ def load_sac_expert(task: str, cfg: SACExpertConfig, cache_dir: str | os.PathLik
         raise DamagedCacheError(f"expert weights {actor_file} cannot be loaded into the actor ({err}); "
                                 f"{hint}") from err
     return SACExpert(actor.eval(), metadata, path)
+
+
+def update_expert_report(task: str, cfg: SACExpertConfig, report: dict,
+                         cache_dir: str | os.PathLike | None = None) -> None:
+    """Replace the ``report`` of a cached (verified) expert's metadata, atomically (e.g. with the final evaluation
+    added after the weights were cached)."""
+    expert = load_sac_expert(task, cfg, cache_dir)
+    meta_file = expert.path / METADATA_FILE
+    tmp = meta_file.with_name(f".{METADATA_FILE}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps({**expert.metadata, "report": report}, indent=1))
+    os.replace(tmp, meta_file)
 
 
 # ---------------------------------------------------------------------------------------------------- controller
