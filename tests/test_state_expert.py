@@ -168,7 +168,7 @@ def test_a_garbled_or_mismatching_cache_is_one_clear_error_and_never_retrained(t
         load_sac_expert(CUP, TINY, tmp_path)
 
 
-def test_a_missing_expert_names_the_exact_training_command(tmp_path, monkeypatch):
+def test_make_expert_names_the_exact_training_command_then_loads_the_cached_expert(tmp_path, monkeypatch):
     from envs import make_env
     from envs.experts import make_expert
 
@@ -177,11 +177,19 @@ def test_a_missing_expert_names_the_exact_training_command(tmp_path, monkeypatch
     try:
         with pytest.raises(MissingCacheFileError) as err:
             make_expert(CUP, env)
+        assert "python recipes/train_state_expert.py --task dmc/ball_in_cup-catch" in str(err.value)
+        assert str(expert_folder(CUP, EXPERT_CONFIGS[CUP])) in str(err.value)
+        assert train_command(CUP) == "python recipes/train_state_expert.py --task dmc/ball_in_cup-catch"
+
+        _saved_untrained(None, EXPERT_CONFIGS[CUP])  # the registered config's folder under $RL4D_CACHE/experts
+        policy = make_expert(CUP, env)
+        td = policy(env.reset())
+        sim = policy.sim
+        expected = policy.controller.expert.actor.module[0].module(torch.from_numpy(
+            state_observation(sim.physics, sim.dm_env.task, ["position", "velocity"])))[0]
+        np.testing.assert_allclose(td["action"].numpy(), torch.tanh(expected).detach().numpy(), atol=1e-6)
     finally:
         env.close()
-    assert "python recipes/train_state_expert.py --task dmc/ball_in_cup-catch" in str(err.value)
-    assert str(expert_folder(CUP, EXPERT_CONFIGS[CUP])) in str(err.value)
-    assert train_command(CUP) == "python recipes/train_state_expert.py --task dmc/ball_in_cup-catch"
 
 
 def test_unknown_or_non_dmc_tasks_are_clear_errors(tmp_path):
