@@ -8,7 +8,9 @@ Cameras look at a target point (default: the task's workspace-box centre) from a
 distance (``CameraRanges``). They are rendered exactly like ``make_env`` renders a camera whose pose is overridden
 (``CameraSpec(name=<default camera>, pose=P)``): same ``MujocoRGBDRenderer`` settings, the task's default scene
 camera with its GL pose replaced, so a view at the default camera's pose equals ``make_env``'s observation bit for
-bit (tested), and a random view equals ``make_env(cameras=CameraSpec(default, pose=P))``.
+bit (tested), and a random view equals ``make_env(cameras=CameraSpec(default, pose=P))``. ManiSkill tasks render
+through their default sensor camera moved with ``set_local_pose`` (``envs/multiview_maniskill.py``, the same
+guarantees; depth to its 1 mm quantisation); :func:`make_multiview_renderer` picks the suite's renderer.
 
 Stored per view (docs/CONVENTIONS.md camera convention): ``rgb`` uint8 ``[H, W, 3]``, ``depth`` float32 ``[H, W]``
 metric z-depth (0 = no geometry; MetaWorld's far floor/skybox is real geometry up to ~85 m away),
@@ -62,6 +64,7 @@ __all__ = [
     "MultiViewRenderer",
     "build_multiview_dataset",
     "default_camera_ranges",
+    "make_multiview_renderer",
     "multiview_cache_key",
     "sample_camera_poses",
 ]
@@ -143,7 +146,9 @@ def default_camera_ranges(task: str) -> CameraRanges:
     show the arm), elevation 15-60 deg. MetaWorld: 0.7-1.2x the default camera's distance (``corner2`` is 1.8 m
     away with a 60 deg field of view; further out the table is a few pixels at 64x64), looking at the workspace
     centre. Adroit: 0.8-1.5x, looking at the workspace centre lowered to z = 0.2 m (between the table and the hand,
-    so objects on the table are not at the image's bottom edge).
+    so objects on the table are not at the image's bottom edge). ManiSkill: elevation 20-60 deg (lower views see
+    past the floor's edge into empty space), 0.6-1.1x, looking at the workspace centre lowered to z = 0.1 m (the
+    sensor's 90 deg field of view leaves the 4 cm cube a few pixels at 64x64 from further away).
     """
     spec = get_task(task)  # KeyError for an unknown task
     if spec.suite == "metaworld":
@@ -151,6 +156,9 @@ def default_camera_ranges(task: str) -> CameraRanges:
     if spec.suite == "adroit":
         cx, cy, _ = (float(v) for v in spec.workspace_center)
         return CameraRanges(distance_scale=(0.8, 1.5), target=(cx, cy, 0.2))
+    if spec.suite == "maniskill":
+        cx, cy, _ = (float(v) for v in spec.workspace_center)
+        return CameraRanges(elevation_deg=(20.0, 60.0), distance_scale=(0.6, 1.1), target=(cx, cy, 0.1))
     return CameraRanges()
 
 
@@ -414,15 +422,29 @@ def _pick_states(demos: DemoDataset, num_states: int, seed: int) -> list[tuple[i
     return [rows[i] for i in sorted(chosen.tolist())]
 
 
-def _replay_env(task: str, demos: DemoDataset):
-    """An env like the demos' one that renders nothing (we render ourselves)."""
+def _replay_env(task: str, demos: DemoDataset, image_size: tuple[int, int]):
+    """An env like the demos' one that renders nothing (we render ourselves). ManiSkill's sensor cameras are built
+    at the env's ``image_size``, so there it is the dataset's."""
     from envs.factory import make_env
 
     kwargs = dict(demos.metadata["config"].get("env_kwargs") or {})
     for key in ("cameras", "image_size", "num_points", "point_cloud_rgb", "fps_backend"):
         kwargs.pop(key, None)
     kwargs["observations"] = ("agent_pos",)
+    if get_task(task).suite == "maniskill":
+        kwargs["image_size"] = tuple(image_size)
     return make_env(task, seed=0, **kwargs)
+
+
+def make_multiview_renderer(env, image_size: tuple[int, int], fovy: float | None = None):
+    """The renderer of ``env``'s suite: :class:`MultiViewRenderer` (MuJoCo suites) or
+    ``envs.multiview_maniskill.ManiSkillMultiViewRenderer``; both offer ``intrinsics``, ``default_pose()``,
+    ``render(poses [V, 4, 4]) -> (rgb, depth)`` and ``close()``, rendering as ``make_env`` does."""
+    if env.task.suite == "maniskill":
+        from envs.multiview_maniskill import ManiSkillMultiViewRenderer  # imports SAPIEN only here
+
+        return ManiSkillMultiViewRenderer(env, image_size, fovy=fovy)
+    return MultiViewRenderer(env, image_size, fovy=fovy)
 
 
 def _generate_into(
@@ -441,8 +463,12 @@ def _generate_into(
     spec = get_task(task)
     h, w = image_size
     num_states = len(picks)
-    env = _replay_env(task, demos)
-    renderer = MultiViewRenderer(env, image_size, fovy=ranges.fovy)
+    env = _replay_env(task, demos, image_size)
+    try:
+        renderer = make_multiview_renderer(env, image_size, fovy=ranges.fovy)
+    except Exception:
+        env.close()
+        raise
     try:
         env.reset()  # a state to measure the default camera in (scene cameras of these tasks are static)
         target = np.asarray(
@@ -553,7 +579,8 @@ def build_multiview_dataset(
     """Multi-view RGB-D states of ``task``'s expert demos from random cameras, generated once and cached.
 
     Args:
-        task: e.g. ``"metaworld/pick-place-v3"`` (all MetaWorld experts work; Adroit: relocate and pen).
+        task: e.g. ``"metaworld/pick-place-v3"`` (all MetaWorld experts work; Adroit: relocate and pen; ManiSkill:
+            every task with an expert, rendered by ``envs/multiview_maniskill.py``).
         num_states: states S drawn (distinct, seeded) from all demo rows, terminal observations included.
         views_per_state: V random cameras per state (DiffuView uses N + M = 8).
         image_size: ``(H, W)``.

@@ -3,6 +3,7 @@
     python scripts/multiview_preview.py --task metaworld/pick-place-v3 --out docs/previews \
         [--states 3] [--num-states 24] [--views 8] [--size 64] [--seed 0] [--cache-dir DIR]
 
+Any task with an expert works (MetaWorld, Adroit relocate / pen, ManiSkill: ``--task maniskill/PickCube-v1``).
 Generates (or loads from the cache) the dataset with ``envs.multiview_data.build_multiview_dataset`` and writes
 ``<out>/multiview_<task with / -> _>.png``. Look at it to check the cameras frame the scene (objects visible, none
 behind the camera, none upside-down). Prints the generation speed recorded in the dataset's metadata.
