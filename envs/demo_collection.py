@@ -233,6 +233,8 @@ def collect_demos(
     progress: bool = True,
     stop_after_success: bool = False,
     action_noise: float = 0.0,
+    num_workers: int = 1,
+    worker_timeout_s: float = 1800.0,
 ) -> DemoDataset:
     """Expert demonstrations for ``task``: ``num_episodes`` successful episodes, cached on disk.
 
@@ -251,6 +253,12 @@ def collect_demos(
     ``envs.experts.ExpertPolicy``): ``action`` holds the expert's clean action (the label a policy learns) and
     ``("expert", "executed_action")`` what the env executed (what :meth:`DemoDataset.replay` plays).
 
+    With ``num_workers > 1`` the attempts run in that many worker processes at once (``envs/parallel_demos.py``),
+    attempt i from the episode seed the single process gives it, so the cached demos are the same bytes; the
+    worker count is not part of the cache key. A worker that dies, or does not answer a reset or step within
+    ``worker_timeout_s`` (the pen's rehearsing expert plans whole episodes in one step), stops the collection
+    with a ``DemoWorkerError`` naming it, and nothing is cached.
+
     Args:
         task: task name (``"metaworld/button-press-v3"``, ``"adroit/door"``, ...).
         env_kwargs: passed to ``envs.make_env`` (cameras, image_size, num_points, observations, ...).
@@ -264,6 +272,8 @@ def collect_demos(
         raise ValueError(f"max_attempts ({max_attempts}) must be >= num_episodes ({num_episodes})")
     if not action_noise >= 0:
         raise ValueError(f"action_noise must be >= 0, got {action_noise}")
+    if int(num_workers) < 1 or not worker_timeout_s > 0:
+        raise ValueError(f"num_workers must be >= 1 and worker_timeout_s > 0, got {num_workers}, {worker_timeout_s}")
     env_kwargs = dict(env_kwargs or {})
     if "seed" in env_kwargs:
         raise ValueError("pass the seed as collect_demos(seed=...), not inside env_kwargs")
@@ -290,7 +300,8 @@ def collect_demos(
     try:
         with cache_write(tmp, "demo cache", target):
             try:
-                metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress)
+                metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress, int(num_workers),
+                                         worker_timeout_s)
                 metadata["key"] = key
                 publish_folder(tmp, target, metadata, DemoDataset.load)
             except FileNotFoundError as err:
@@ -326,15 +337,27 @@ def _cached_superset(task_dir: Path, config: dict) -> Path | None:
 
 
 def _collect_into(
-    tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int | None, progress: bool
+    tmp: Path, task: str, config: dict, env_kwargs: dict, max_attempts: int | None, progress: bool,
+    num_workers: int = 1, worker_timeout_s: float = 1800.0,
 ) -> dict:
     from torchrl.collectors import Collector
-    from torchrl.data import LazyMemmapStorage, ReplayBuffer
-    from tqdm.auto import tqdm
 
     from envs.experts import make_expert
 
-    num_episodes, min_steps = config["num_episodes"], config["min_success_steps"]
+    num_episodes = config["num_episodes"]
+    if num_workers > 1:  # the attempts in worker processes, handed back in attempt order (envs/parallel_demos.py)
+        from envs.parallel_demos import parallel_attempts
+
+        info, attempts = parallel_attempts(task, config["seed"], env_kwargs, config.get("action_noise", 0.0),
+                                           num_workers, worker_timeout_s)
+        try:
+            if max_attempts is None:
+                max_attempts = num_episodes * info["attempts_per_demo"]
+            num_rows, kept, tried = _keep_successes(tmp, task, config, attempts, info["max_steps"], info["obs_keys"],
+                                                  info["extra_keys"], max_attempts, progress)
+        finally:
+            attempts.close()
+        return _finish(tmp, task, config, num_rows, kept, tried)
     env = _make_env(task, config["seed"], env_kwargs)
     try:
         max_steps = int(getattr(env, "max_episode_steps", None) or env.task.max_episode_steps)
@@ -345,53 +368,73 @@ def _collect_into(
         obs_keys = _obs_keys(env)
         extra_keys = [k for k in expert.out_keys if k != "action"]
         collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=-1)
-        buffer = ReplayBuffer(
-            storage=LazyMemmapStorage(num_episodes * (max_steps + 1), scratch_dir=tmp / STORAGE_DIR)
-        )
-        kept: list[dict] = []
-        tried = 0
-        bar = tqdm(total=num_episodes, desc=f"demos {task}", disable=not progress, unit="ep")
         try:
-            for traj in _iter_episodes(collector):
-                tried += 1
-                success = traj.get(("next", "success")).reshape(-1)
-                held_at = success_held_at(success, min_steps)
-                if held_at is not None:
-                    if config["stop_after_success"]:
-                        traj, success = traj[: held_at + 1], success[: held_at + 1]
-                    run = longest_success_run(success)
-                    rows = _labelled_clean(_episode_rows(traj, obs_keys, extra_keys, episode=len(kept)))
-                    episode_seed = int(traj.get("episode_seed").reshape(-1)[0])
-                    rows.set("episode_seed", torch.full((rows.shape[0],), episode_seed, dtype=torch.int64))
-                    buffer.extend(rows)
-                    first = int(torch.nonzero(success)[0]) + 1 if bool(success.any()) else None
-                    kept.append(
-                        {
-                            "length": traj.shape[0],
-                            "seed": episode_seed,
-                            "attempt": tried - 1,
-                            "first_success_step": first,
-                            "longest_success_run": run,
-                            "final_success": bool(success[-1]),
-                        }
-                    )
-                    bar.update(1)
-                bar.set_postfix(tried=tried)
-                if len(kept) == num_episodes or tried >= max_attempts:
-                    break
+            num_rows, kept, tried = _keep_successes(tmp, task, config, _iter_episodes(collector), max_steps, obs_keys,
+                                                  extra_keys, max_attempts, progress)
         finally:
-            bar.close()
             collector.shutdown()
     finally:
         env.close()
+    return _finish(tmp, task, config, num_rows, kept, tried)
+
+
+def _keep_successes(tmp: Path, task: str, config: dict, attempts, max_steps: int, obs_keys: list,
+                    extra_keys: list, max_attempts: int, progress: bool):
+    """Write the first ``num_episodes`` successful trajectories of ``attempts`` (in attempt order) to a
+    ``ReplayBuffer(LazyMemmapStorage)`` under ``tmp``; returns ``(rows written, kept episode records, attempts
+    tried)``."""
+    from torchrl.data import LazyMemmapStorage, ReplayBuffer
+    from tqdm.auto import tqdm
+
+    num_episodes, min_steps = config["num_episodes"], config["min_success_steps"]
+    buffer = ReplayBuffer(storage=LazyMemmapStorage(num_episodes * (max_steps + 1), scratch_dir=tmp / STORAGE_DIR))
+    kept: list[dict] = []
+    tried = 0
+    bar = tqdm(total=num_episodes, desc=f"demos {task}", disable=not progress, unit="ep")
+    try:
+        for traj in attempts:
+            tried += 1
+            success = traj.get(("next", "success")).reshape(-1)
+            held_at = success_held_at(success, min_steps)
+            if held_at is not None:
+                if config["stop_after_success"]:
+                    traj, success = traj[: held_at + 1], success[: held_at + 1]
+                run = longest_success_run(success)
+                rows = _labelled_clean(_episode_rows(traj, obs_keys, extra_keys, episode=len(kept)))
+                episode_seed = int(traj.get("episode_seed").reshape(-1)[0])
+                rows.set("episode_seed", torch.full((rows.shape[0],), episode_seed, dtype=torch.int64))
+                buffer.extend(rows)
+                first = int(torch.nonzero(success)[0]) + 1 if bool(success.any()) else None
+                kept.append(
+                    {
+                        "length": traj.shape[0],
+                        "seed": episode_seed,
+                        "attempt": tried - 1,
+                        "first_success_step": first,
+                        "longest_success_run": run,
+                        "final_success": bool(success[-1]),
+                    }
+                )
+                bar.update(1)
+            bar.set_postfix(tried=tried)
+            if len(kept) == num_episodes or tried >= max_attempts:
+                break
+    finally:
+        bar.close()
+    num_rows = len(buffer)
+    del buffer  # the storage's files are complete once the buffer is gone
+    return num_rows, kept, tried
+
+
+def _finish(tmp: Path, task: str, config: dict, num_rows: int, kept: list[dict], tried: int) -> dict:
+    """The ``only k of n`` error when too few attempts succeeded, else the folder's metadata."""
+    num_episodes, min_steps = config["num_episodes"], config["min_success_steps"]
     if len(kept) < num_episodes:
         raise RuntimeError(
             f"{task}: only {len(kept)} of {tried} expert episodes succeeded (success held >= {min_steps} steps); "
             f"needed {num_episodes}. Raise max_attempts (--data.max_attempts in the recipes), lower min_success_steps, "
             "or fix the expert."
         )
-    num_rows = len(buffer)
-    del buffer
     data = TensorDict.load_memmap(tmp / STORAGE_DIR)
     columns = column_manifest(data, tmp / STORAGE_DIR, batch_dims=1)
     return {
