@@ -67,6 +67,9 @@ class DataConfig:
     ``num_demos``. It bounds the search only (the kept episodes are the first successes either way)."""
     rebuild: bool = field(default=False, metadata={"fingerprint": False})
     """collect the demos again, replacing a cached copy (e.g. one reported as damaged)."""
+    num_workers: int = field(default=1, metadata={"fingerprint": False})
+    """worker processes collecting expert demos at once (one per core); the demos are the same bytes whatever
+    the count (``envs/parallel_demos.py``), so it is not part of the demo cache key."""
     source: str = "expert"
     """where the demos come from: ``expert`` (the task's rl4d expert, collected and cached), ``zarr:PATH`` (a DP3 /
     Diffusion Policy zarr replay buffer, ``envs/zarr_demos.py``) or ``lerobot:PATH`` (a LeRobot v2 dataset folder,
@@ -88,6 +91,8 @@ class DataConfig:
         from envs.demo_sources import parse_source
 
         parse_source(self.source)  # ValueError for anything but expert / kind:PATH (the file is read at run time)
+        if self.num_workers < 1:
+            raise ValueError(f"data.num_workers must be >= 1, got {self.num_workers}")
         if self.max_attempts is not None and self.max_attempts < self.num_demos:
             raise ValueError(f"data.max_attempts ({self.max_attempts}) must be >= data.num_demos ({self.num_demos})")
 
@@ -269,7 +274,7 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
                 cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
                 min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
                 max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise,
-                rebuild=cfg.data.rebuild and distributed.is_main(),
+                num_workers=cfg.data.num_workers, rebuild=cfg.data.rebuild and distributed.is_main(),
             )
         else:
             demos = _imported_demos(cfg, data_keys)
