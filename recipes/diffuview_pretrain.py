@@ -2,6 +2,7 @@
 
     python recipes/diffuview_pretrain.py                                  # quick preset, CPU minutes
     python recipes/diffuview_pretrain.py --train.steps 2000 --data.num_states 400
+    python recipes/diffuview_pretrain.py --task maniskill/PickCube-v1     # one task's states (any suite's expert)
     python recipes/diffuview_pretrain.py --preset paper --train.device cuda   # needs a local SD VAE
     python recipes/diffuview_pretrain.py --resume
 
@@ -83,7 +84,8 @@ class PretrainDataConfig:
 class DiffuViewPretrainConfig(ExperimentConfig):
     agent: str = PRETRAIN_AGENT
     task: str = "metaworld/multi-task"
-    """a label only: the tasks are ``data.tasks``."""
+    """a label, unless it names a registered task (``maniskill/PickCube-v1``): then the data of that task alone
+    (with ``data.tasks`` left at the quick default; else it must be one of ``data.tasks``)."""
     run_dir: str = field(default="auto", metadata={"fingerprint": False})
     """output folder; ``auto`` = ``runs/diffuview_pretrain/seed<S>``."""
     model: MultiViewModelConfig = field(default_factory=MultiViewModelConfig.quick)
@@ -217,6 +219,22 @@ def markdown_table(rows: list[dict], header: str) -> str:
 
 # ------------------------------------------------------------------------------------------------------- main
 def resolve(cfg: DiffuViewPretrainConfig) -> DiffuViewPretrainConfig:
+    """``--task <registered task>`` (e.g. ``maniskill/PickCube-v1``) pretrains on that task alone when
+    ``data.tasks`` is left at its default; the default ``task`` is only a label."""
+    from envs.tasks import UnknownTaskError, get_task
+
+    try:
+        get_task(cfg.task)
+    except UnknownTaskError:
+        pass
+    else:
+        if cfg.data.tasks == PretrainDataConfig().tasks:
+            cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, tasks=(cfg.task,)))
+        elif cfg.task not in [qualify_task(t, "metaworld") for t in cfg.data.tasks]:
+            from agents.training.user_errors import ConfigError
+
+            raise ConfigError(f"--task {cfg.task} is not one of --data.tasks {list(cfg.data.tasks)}; pass one of "
+                              "them (or only one of the two flags)")
     if cfg.run_dir == "auto":
         cfg = dataclasses.replace(cfg, run_dir=f"runs/{cfg.agent}/seed{cfg.train.seed}")
     return cfg
