@@ -9,7 +9,9 @@
 
 so episode i always runs from seed ``cfg.seed + i``, whatever ``n_envs`` and ``parallel``. Under torchrun the
 ranks split the waves (rank r runs waves r, r + W, ...) and every rank gets all the episodes back in episode order
-(``all_gather_object``); only rank 0 writes the JSON file (wave 0, the video's, is always rank 0's). Per episode:
+(``all_gather_object``); only rank 0 writes the JSON file (wave 0, the video's, is always rank 0's). With
+``cfg.backend == "ray"`` the episodes run in ``n_envs`` Ray actors instead, in contiguous chunks with the same
+seeds (``agents.ray_evaluation``), possibly on other machines. Per episode:
 ``success`` (``success_rate``): with ``cfg.end_at_success`` (default) the episode ends at its first success
 frame (``TerminateOnSuccess``), so this counts episodes that reach the goal; otherwise success at its last step
 (then ``success_rate_last_step`` too). Also recorded: success at any step (``success_rate_any``), return and
@@ -158,6 +160,11 @@ class Evaluator:
         self.device = torch.device(device) if device is not None else None
         self._env: EnvBase | None = None
         self._calls = 0
+        self._ray = None  # eval.backend "ray": the Ray actors that run the episodes (agents.ray_evaluation)
+        if cfg.backend == "ray":
+            from agents.ray_evaluation import RayEpisodes
+
+            self._ray = RayEpisodes(env_factory, cfg, policy_factory, video_seeds=self.video_seeds)
 
     @property
     def env(self) -> EnvBase:
@@ -173,6 +180,8 @@ class Evaluator:
         return self._env
 
     def close(self) -> None:
+        if self._ray is not None:
+            self._ray.close()
         if self._env is not None and not self._env.is_closed:
             self._env.close()
         self._env = None
@@ -201,6 +210,11 @@ class Evaluator:
         from torchrl.collectors import Collector
         from tqdm.auto import tqdm
 
+        if self._ray is not None:
+            episodes, clips, seconds_per_episode = self._ray(model)
+            self._calls += 1
+            video = self._save_video(clips, episodes, step) if self.video_seeds else None
+            return self._report(episodes, seconds_per_episode, video, step)
         cfg, env = self.cfg, self.env
         policy = self.policy_factory(model) if self.policy_factory is not None else model
         n, T = cfg.n_envs, cfg.max_steps
@@ -255,13 +269,19 @@ class Evaluator:
         self._calls += 1
         video = self._save_video(clips, episodes, step) if self.video_seeds and distributed.is_main() else None
         episodes, rollout_s = _gather_episodes(episodes, rollout_s)
+        return self._report(episodes, rollout_s / waves, video, step)
+
+    def _report(self, episodes: list[dict[str, Any]], seconds_per_episode: float, video: Path | None,
+                step: int | None) -> dict[str, Any]:
+        """The result of one evaluation from its per-episode records (episode order); written to ``out_dir``."""
+        cfg = self.cfg
         result = {
             "success_rate": float(np.mean([e["success"] for e in episodes])),
             "success_rate_any": float(np.mean([e["success_any"] for e in episodes])),
             "return_mean": float(np.mean([e["return"] for e in episodes])),
             "episode_length_mean": float(np.mean([e["length"] for e in episodes])),
             "episodes": len(episodes),
-            "seconds_per_episode": rollout_s / waves,
+            "seconds_per_episode": seconds_per_episode,
             "camera_shift_deg": float(cfg.camera_shift_deg),
             "video": str(video) if video is not None else None,
             "per_episode": episodes,

@@ -22,6 +22,7 @@ import os
 from collections import defaultdict
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Literal
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -40,6 +41,9 @@ class ViewShiftConfig:
     episodes: int = 20
     n_envs: int = 1
     parallel: bool = False
+    backend: Literal["local", "ray"] = "local"
+    """``ray``: the episodes of each angle split over ``n_envs`` Ray workers (``pip install 'rl4d[ray]'``;
+    docs/scaling.md), the same episodes as ``local``."""
     max_steps: int | None = None
     """episode length; None = each run's own eval.max_steps."""
     seed: int = 100_000
@@ -96,8 +100,9 @@ def evaluate_run(run_dir: str, cfg: ViewShiftConfig, out_dir: Path, taken: set[s
     record = {"run_dir": str(run_dir), "agent": run_cfg.agent, "task": run_cfg.task, "seed": run_cfg.train.seed,
               "label": label, "success": {}, "success_any": {}, "return_mean": {}}
     for angle in cfg.angles:
-        eval_cfg = EvalConfig(episodes=cfg.episodes, n_envs=cfg.n_envs, parallel=cfg.parallel, max_steps=max_steps,
-                              best_k=1, save_video=cfg.save_video, camera_shift_deg=angle, seed=cfg.seed)
+        eval_cfg = EvalConfig(episodes=cfg.episodes, n_envs=cfg.n_envs, parallel=cfg.parallel, backend=cfg.backend,
+                              max_steps=max_steps, best_k=1, save_video=cfg.save_video, camera_shift_deg=angle,
+                              seed=cfg.seed)
         evaluator = Evaluator(env_factory, eval_cfg, out_dir=out_dir / label / f"shift_{angle:g}",
                               policy_factory=RecedingHorizonPolicy.from_policy, device=device)
         try:

@@ -197,6 +197,10 @@ class EvalConfig:
     episodes, so the policy still sees its own image size (ManiSkill: its frames upscaled)."""
     video_episodes: int = _runtime(4)
     """how many episodes (the first ones, from seed ``seed`` on) the video shows; at most ``episodes``."""
+    backend: Literal["local", "ray"] = _runtime("local")
+    """``local``: the env copies run in this process or its ``ParallelEnv`` workers. ``ray``: the episodes are split
+    into ``n_envs`` contiguous chunks, each run by one Ray actor with one env (on any machine of a Ray cluster;
+    ``pip install 'rl4d[ray]'``, docs/scaling.md); the same episodes and seeds as ``local``."""
     step_timeout_s: float = _runtime(300.0)
     """with ``parallel``: the longest wait for an env worker's reset or step before the evaluation stops with an
     error naming the worker (which is killed); generous, since a simulator's first render can take minutes
@@ -216,6 +220,10 @@ class EvalConfig:
         for name in ("episodes", "n_envs", "max_steps", "best_k", "video_fps", "video_episodes"):
             _check(getattr(self, name) >= 1, f"eval.{name} must be >= 1, got {getattr(self, name)}")
         _check(self.step_timeout_s > 0, f"eval.step_timeout_s must be > 0, got {self.step_timeout_s}")
+        _check(self.backend in ("local", "ray"), f"eval.backend must be 'local' or 'ray', got {self.backend!r}")
+        _check(not (self.backend == "ray" and self.parallel),
+               "eval.parallel is for the local backend; with eval.backend 'ray' each of the eval.n_envs Ray "
+               "workers runs one env: drop eval.parallel")
         _check(self.video_size >= 16, f"eval.video_size must be >= 16 pixels, got {self.video_size}")
         _check(self.n_envs <= self.episodes,
                f"eval.n_envs ({self.n_envs}) cannot exceed eval.episodes ({self.episodes})")
