@@ -276,8 +276,7 @@ def train(cfg: TrainStateExpertConfig) -> tuple[Any, list[str], int, int, dict[s
             timed_out = cfg.time_limit_s is not None and time.perf_counter() - t0 > cfg.time_limit_s
             if (timed_out or stop) and frames < sac.env_steps:
                 why = stop.get("signal") or f"time limit {cfg.time_limit_s:.0f} s"
-                bar.write(f"[rl4d] {why}: stopping after {frames} env steps; caching the expert as "
-                          f"--sac.env_steps {frames}")
+                bar.write(f"[rl4d] {why}: training stops after {frames} env steps")
                 break
     report = {"env_steps": frames, "gradient_steps": grad_steps, "train_wall_s": round(time.perf_counter() - t0, 1),
               "evals": evals}
@@ -315,10 +314,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     else:
         actor, obs_keys, obs_dim, action_dim, report = train(cfg)
         if report["env_steps"] < sac.env_steps:  # stopped early: name the folder after what was trained
+            if report["env_steps"] <= sac.random_frames:
+                raise ConfigError(f"training stopped after {report['env_steps']} env steps, before any gradient "
+                                  f"step (sac.random_frames = {sac.random_frames}); nothing was cached")
             sac = dataclasses.replace(sac, env_steps=report["env_steps"])
-            if sac.random_frames >= sac.env_steps:
-                raise ConfigError(f"training stopped after {sac.env_steps} env steps, before any gradient step "
-                                  f"(sac.random_frames = {sac.random_frames}); nothing was cached")
+            print(f"[rl4d] caching the expert as trained: --sac.env_steps {sac.env_steps}")
         folder = save_sac_expert(cfg.task, sac, actor, obs_keys, obs_dim, action_dim, report, cfg.cache_dir)
         expert = load_sac_expert(cfg.task, sac, cfg.cache_dir)  # what was written reads back and verifies
     if cfg.final_episodes and "final_success_rate" not in report:

@@ -92,6 +92,13 @@ def test_a_stopped_run_is_cached_under_the_steps_it_trained(tmp_path):
     assert load_sac_expert(CUP, trained, tmp_path).metadata["report"] == report
     assert not expert_folder(CUP, dataclasses.replace(TINY, random_frames=0), tmp_path).exists()
 
+    from agents.training.user_errors import ConfigError
+
+    untrained = tmp_path / "untrained"  # stopped while still acting at random: an error, nothing cached
+    with pytest.raises(ConfigError, match="before any gradient step"):
+        main(_tiny_flags(untrained) + ["--time_limit_s", "1e-6", "--eval_every", "0", "--final_episodes", "0"])
+    assert not any(p.is_file() for p in untrained.rglob("*"))
+
 
 def test_stop_requests_turn_the_first_signal_into_a_flag_and_the_second_into_an_interrupt():
     import os
