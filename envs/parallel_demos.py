@@ -19,6 +19,7 @@ killed and named the same way.
 
 from __future__ import annotations
 
+import logging
 import signal
 import time
 from collections.abc import Iterator
@@ -152,7 +153,11 @@ class _WatchedWorkers(ParallelEnv):
         super().__init__(*args, **kwargs)
 
     def _start_workers(self) -> None:
-        super()._start_workers()
+        try:
+            super()._start_workers()
+        except Exception as err:  # TorchRL has shut the others down; the worker printed its traceback above
+            raise DemoWorkerError(f"demo collection stopped: a worker could not build its env or expert ({err}); "
+                                  "its traceback is printed above") from err
         self.BATCHED_PIPE_TIMEOUT = self.step_timeout_s
         self.processes = [(p.pid, p._popen) for p in self._workers]  # Popen keeps the exit code after close()
 
@@ -163,16 +168,20 @@ class _WatchedWorkers(ParallelEnv):
         except RuntimeError as err:
             if time.monotonic() - start < self.BATCHED_PIPE_TIMEOUT:
                 raise
+            waited_for = list(workers_range)
+            flags, slots = getattr(self, "_shm_done_flags", None), getattr(self, "_worker_indices", None)
+            if self._use_buffers and flags is not None and slots is not None:  # those that did not flag done
+                waited_for = [i for i in waited_for if not flags[slots[i]]] or waited_for
             hung = []
-            for i in workers_range:
+            for i in waited_for:
                 process = self._workers[i]
+                hung.append(f"worker {i} (pid {process.pid})")
                 if process.is_alive():
-                    hung.append(f"worker {i} (pid {process.pid})")
                     process.kill()
             self._timeout = min(self._timeout, 1.0)
-            raise DemoWorkerError(f"demo collection stopped: {', '.join(hung) or 'a worker'} did not answer within "
-                                  f"{self.BATCHED_PIPE_TIMEOUT:g} s and was killed (collect_demos(worker_timeout_s"
-                                  "=...) if the expert is only slow)") from err
+            raise DemoWorkerError(f"demo collection stopped: {', '.join(hung)} did not answer within "
+                                  f"{self.BATCHED_PIPE_TIMEOUT:g} s and {'was' if len(hung) == 1 else 'were'} killed "
+                                  "(raise collect_demos' worker_timeout_s if the expert is only slow)") from err
 
     def dead_worker_error(self) -> DemoWorkerError | None:
         """One error naming the workers that ended abnormally (those TorchRL terminated after the first death only
@@ -222,9 +231,18 @@ def parallel_attempts(task: str, seed: int, env_kwargs: dict, action_noise: floa
         info["obs_keys"] = [k for k in env.observation_spec.keys(True, True)
                             if (k if isinstance(k, str) else k[0]) not in (DEMO_KEY, "expert", "episode_seed")]
     except BaseException:
-        env.close(raise_if_closed=False)
+        _close_after_failure(env)
         raise
     return info, _attempts_in_order(env, info["max_steps"], num_workers)
+
+
+def _close_after_failure(env: _WatchedWorkers) -> None:
+    """Close workers a failure may have left half shut down, without hiding that failure behind TorchRL's own
+    complaint about them."""
+    try:
+        env.close(raise_if_closed=False)
+    except Exception as err:  # noqa: BLE001 - the env is broken either way; the caller raises the cause
+        logging.getLogger(__name__).debug("closing the failed demo workers: %s", err)
 
 
 def _checked(env: _WatchedWorkers, run):
@@ -243,7 +261,7 @@ def _attempts_in_order(env: _WatchedWorkers, max_steps: int, num_workers: int) -
     from torchrl.collectors import Collector
     from torchrl.collectors.utils import split_trajectories
 
-    collector = None
+    collector, failed = None, True
     try:
         collector = Collector(env, _CopyExpertAction(), frames_per_batch=num_workers * max_steps, total_frames=-1)
         batches = iter(collector)
@@ -261,9 +279,14 @@ def _attempts_in_order(env: _WatchedWorkers, max_steps: int, num_workers: int) -
                     traj = torch.cat(pieces, 0) if len(pieces) > 1 else pieces[0]
                     finished[int(traj.get(ATTEMPT)[0])] = traj
             while next_attempt in finished:
+                failed = False  # closing the iterator here (the caller has enough) is no failure
                 yield finished.pop(next_attempt)
+                failed = True
                 next_attempt += 1
     finally:
-        if collector is not None:
-            collector.shutdown(close_env=False)
-        env.close(raise_if_closed=False)
+        if failed:
+            _close_after_failure(env)
+        else:
+            if collector is not None:
+                collector.shutdown(close_env=False)
+            env.close(raise_if_closed=False)

@@ -61,9 +61,17 @@ def test_too_few_successes_raise_the_same_error_with_two_workers(tmp_path):
 
 
 def test_a_failing_worker_is_named_and_nothing_is_cached(tmp_path):
-    with pytest.raises(DemoWorkerError, match=r"worker \d \(pid \d+\) exited with status 1"):
+    with pytest.raises(DemoWorkerError, match=r"a worker could not build its env or expert .*worker \d"):
         collect_demos(TASK, 1, seed=0, env_kwargs={**KWARGS, "observations": ("no_such_key",)},
                       cache_dir=tmp_path, progress=False, num_workers=2)
+    task_dir = tmp_path / TASK.replace("/", "__")
+    assert not task_dir.exists() or not list(task_dir.iterdir())
+
+
+def test_a_worker_that_does_not_answer_in_time_is_killed_and_named(tmp_path):
+    with pytest.raises(DemoWorkerError, match=r"worker \d \(pid \d+\).* did not answer within 0.0001 s"):
+        collect_demos(TASK, 1, seed=0, env_kwargs=KWARGS, cache_dir=tmp_path, progress=False, num_workers=2,
+                      worker_timeout_s=1e-4)  # a reset (render, cloud, expert) takes longer than 0.1 ms
     task_dir = tmp_path / TASK.replace("/", "__")
     assert not task_dir.exists() or not list(task_dir.iterdir())
 
