@@ -37,7 +37,7 @@ if TYPE_CHECKING:  # imported where a run starts: the configs (and a recipe's --
 
 __all__ = [
     "DataConfig", "ImitationConfig", "env_kwargs", "qualify_task", "replace_model", "resolve_run",
-    "run_imitation",
+    "run_imitation", "training_demos",
 ]
 
 
@@ -244,6 +244,24 @@ def run_imitation(
         return _run_claimed(cfg, build_agent, data_keys)
 
 
+def training_demos(cfg: ImitationConfig, data_keys: Sequence[str], rebuild: bool = False):
+    """The run's demonstrations (``envs.demos.DemoDataset``): the expert's, collected or read from the cache with
+    the run's ``data`` settings, or the imported dataset of ``data.source``. ``data_keys``: the observations they
+    must hold (the agent's plus its clock keys); ``cfg`` with its action noise resolved
+    (:func:`with_default_action_noise`)."""
+    from envs.demos import collect_demos
+
+    if cfg.data.source != "expert":
+        return _imported_demos(cfg, data_keys)
+    return collect_demos(
+        cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed,
+        env_kwargs=env_kwargs(cfg, _env_observations(data_keys, with_pixels=False)),
+        min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
+        max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise, num_workers=cfg.data.num_workers,
+        rebuild=rebuild,
+    )
+
+
 def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], data_keys: Sequence[str]
                  ) -> dict[str, Any]:
     import torch
@@ -258,7 +276,6 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     cfg = with_default_action_noise(cfg)
     data_keys = tuple(dict.fromkeys([*data_keys, *clock_keys(cfg.model)]))
     from envs import make_env
-    from envs.demos import collect_demos
 
     seed_everything(cfg.train.seed)
     run_dir = Path(cfg.run_dir)
@@ -267,17 +284,8 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
 
     # 1. demonstrations (cached by task, observations, sizes, episodes and seed)
     t0 = time.perf_counter()
-    demo_obs = _env_observations(data_keys, with_pixels=False)
     with distributed.main_first():  # under torchrun rank 0 collects and caches, the others then read the cache
-        if cfg.data.source == "expert":
-            demos = collect_demos(
-                cfg.task, cfg.data.num_demos, seed=cfg.data.demo_seed, env_kwargs=env_kwargs(cfg, demo_obs),
-                min_success_steps=cfg.data.min_success_steps, stop_after_success=cfg.data.stop_after_success,
-                max_attempts=cfg.data.max_attempts, action_noise=cfg.data.action_noise,
-                num_workers=cfg.data.num_workers, rebuild=cfg.data.rebuild and distributed.is_main(),
-            )
-        else:
-            demos = _imported_demos(cfg, data_keys)
+        demos = training_demos(cfg, data_keys, rebuild=cfg.data.rebuild and distributed.is_main())
     timings["demos_s"] = time.perf_counter() - t0
 
     # 2. agent, normalisers fitted on the demonstrations

@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-__all__ = ["restore_policy"]
+__all__ = ["TrainingParts", "restore_policy", "restore_training"]
 
 
 def _agent_spec(run_dir: str | Path):
@@ -73,3 +74,43 @@ def restore_policy(run_dir: str | Path, which: str = "ema", device: str | torch.
     policy = policy.to(device).eval()
     env_factory = functools.partial(make_env, cfg.task, **env_kwargs(cfg, policy.obs_encoder.obs_keys))
     return policy, cfg, env_factory
+
+
+@dataclass
+class TrainingParts:
+    """What a run trained with, rebuilt from its run dir: the agent's parts (``policy``, ``loss`` with its auxiliary
+    modules, sampler keys), the validated config, the demonstrations and the checkpoint the weights came from."""
+
+    parts: Any
+    cfg: Any
+    demos: Any
+    checkpoint: Path
+
+
+def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingParts:
+    """The run's policy *and* loss modules (a world model's heads too) with the raw (not EMA) weights of its newest
+    checkpoint, and its demonstrations (from the demo cache, collected again if missing): for diagnostics of
+    training itself, e.g. ``scripts/loss_gradient_share.py``. ``initial=True``: the same agent as it was before its
+    first step instead (seeded with ``train.seed``, normalisers fitted on the demos)."""
+    from agents.imitation import training_demos, with_default_action_noise
+    from agents.training.checkpoint import CheckpointManager, saved_state
+    from agents.training.config import load_config
+    from encoders.clock import clock_keys
+
+    run_dir = Path(run_dir)
+    spec = _agent_spec(run_dir)
+    cfg = with_default_action_noise(load_config(spec.config_class, run_dir))
+    checkpoint = CheckpointManager(run_dir / "checkpoints", cfg.agent).latest()
+    if checkpoint is None:
+        raise FileNotFoundError(f"no checkpoint in {run_dir}/checkpoints")
+    data_keys = tuple(dict.fromkeys([*spec.data_keys, *clock_keys(cfg.model)]))
+    demos = training_demos(cfg, data_keys)
+    shapes = {k: tuple(demos.data[k].shape[1:]) for k in data_keys}
+    torch.manual_seed(cfg.train.seed)
+    parts = spec.restore_builder()(cfg.model, shapes, int(demos.data["action"].shape[-1]), task=cfg.task)
+    if initial:
+        parts.policy.fit_normalizers(demos.data)
+    else:
+        parts.policy.load_state_dict(saved_state(checkpoint, "model."), strict=True)
+        parts.loss.load_state_dict(saved_state(checkpoint, "loss."), strict=True)  # holds the policy's modules too
+    return TrainingParts(parts, cfg, demos, checkpoint)

@@ -278,3 +278,16 @@ def test_recipe_end_to_end_smoke(tmp_path, rl4d_cache):
     assert deployed.config.agent == "dp4" and deployed.point_cloud_rgb
     config = json.loads((run_dir / "config.json").read_text())  # the main job's defaults: clock input, DART demos
     assert config["model"]["clock_key"] == "episode_progress" and config["data"]["action_noise"] == 0.05
+    # the training parts come back from the run dir (policy and world-model heads at the checkpoint's weights),
+    # and scripts/loss_gradient_share.py measures the world model's pull on the shared encoders
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("share", Path(__file__).parents[1] / "scripts" / "loss_gradient_share.py")
+    share = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(share)
+    result = share.main([str(run_dir), "--batches", "1", "--batch_size", "4"])
+    for label in ("trained", "init"):
+        point, voxel = result[label]["encoders.point_cloud"], result[label]["global_encoder"]
+        assert point["main_norm"] > 0 and point["aux_norm"] > 0 and voxel["aux_norm"] > 0  # both losses reach both
+        assert result[label]["encoders.agent_pos"]["aux_norm"] == 0  # the world model never reads the state
+    assert result["trained"]["global_encoder"]["main_norm"] != result["init"]["global_encoder"]["main_norm"]

@@ -455,6 +455,20 @@ class CheckpointManager:
             "--overwrite to move its old files aside) or point --run_dir at the run to continue")
 
 
+def saved_state(checkpoint: str | Path, prefix: str) -> dict[str, torch.Tensor]:
+    """The entries of a checkpoint's ``weights.safetensors`` under ``prefix`` (``"model."``: the policy, ``"loss."``:
+    the loss modules), prefix removed, tied tensors (stored once, the other names in the file's metadata) under
+    every name they have."""
+    from safetensors import safe_open
+
+    file = Path(checkpoint) / "weights.safetensors"
+    tensors = read_tensors(file)
+    with safe_open(str(file), "pt") as f:
+        aliases = f.metadata() or {}  # dropped duplicate name -> kept name (tied tensors stored once)
+    wanted = [k for k in set(tensors) | set(aliases) if k.startswith(prefix)]
+    return {k[len(prefix):]: tensors[k] if k in tensors else tensors[aliases[k]] for k in wanted}
+
+
 def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent: str | None = None) -> dict:
     """Load a checkpoint's policy weights into ``module`` for inference.
 
@@ -462,7 +476,6 @@ def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent:
     entries of ``weights.safetensors``. ``path`` may be a checkpoint or a run dir (its newest checkpoint is used).
     Returns the checkpoint meta.
     """
-    from safetensors import safe_open
     from safetensors.torch import load_model
 
     path = Path(path)
@@ -480,13 +493,7 @@ def load_weights(path: str | Path, module: nn.Module, which: str = "ema", agent:
         read_tensors(path / "ema.safetensors")
         load_model(module, str(path / "ema.safetensors"), strict=True)
     elif which == "model":
-        file = str(path / "weights.safetensors")
-        tensors = read_tensors(path / "weights.safetensors")
-        with safe_open(file, "pt") as f:
-            aliases = f.metadata() or {}  # dropped duplicate name -> kept name (tied tensors stored once)
-        wanted = [k for k in set(tensors) | set(aliases) if k.startswith("model.")]
-        sub = {k[len("model."):]: tensors[k] if k in tensors else tensors[aliases[k]] for k in wanted}
-        module.load_state_dict(sub, strict=True)
+        module.load_state_dict(saved_state(path, "model."), strict=True)
     else:
         raise ValueError(f"which must be 'ema' or 'model', got {which!r}")
     return meta
