@@ -156,7 +156,9 @@ class _WatchedWorkers(ParallelEnv):
         try:
             super()._start_workers()
         except Exception as err:  # TorchRL has shut the others down; the worker printed its traceback above
-            raise DemoWorkerError(f"demo collection stopped: a worker could not build its env or expert ({err}); "
+            lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()] or [repr(err)]
+            said = lines[0] if len(lines) == 1 else f"{lines[0]} ... {lines[-1]}"
+            raise DemoWorkerError(f"demo collection stopped: a worker could not build its env or expert ({said}); "
                                   "its traceback is printed above") from err
         self.BATCHED_PIPE_TIMEOUT = self.step_timeout_s
         self.processes = [(p.pid, p._popen) for p in self._workers]  # Popen keeps the exit code after close()

@@ -1,5 +1,7 @@
 """Demo collection in worker processes (``collect_demos(num_workers=2)``): the same bytes, seeds and metadata as one
-process, the same errors, the same cache key; a worker that fails is named and nothing is cached."""
+process, the same errors, the same cache key; a worker that fails is named and nothing is cached. Every test that
+starts workers is marked slow: each worker imports torch and builds its env (~10 s here unloaded, minutes under
+the load of two trainings)."""
 
 import json
 import warnings
@@ -42,6 +44,7 @@ def test_two_workers_cache_the_same_demos_as_one(one_worker, cache):
         assert torch.equal(two.data[key], one_worker.data[key])
 
 
+@pytest.mark.slow
 def test_the_worker_count_does_not_change_the_cache_key(one_worker, cache, monkeypatch):
     def boom(*args, **kwargs):
         raise AssertionError("recollected although the demos are cached")
@@ -60,6 +63,7 @@ def test_too_few_successes_raise_the_same_error_with_two_workers(tmp_path):
     assert not task_dir.exists() or not list(task_dir.iterdir())  # nothing half-written
 
 
+@pytest.mark.slow
 def test_a_failing_worker_is_named_and_nothing_is_cached(tmp_path):
     with pytest.raises(DemoWorkerError, match=r"a worker could not build its env or expert .*worker \d"):
         collect_demos(TASK, 1, seed=0, env_kwargs={**KWARGS, "observations": ("no_such_key",)},
@@ -68,6 +72,7 @@ def test_a_failing_worker_is_named_and_nothing_is_cached(tmp_path):
     assert not task_dir.exists() or not list(task_dir.iterdir())
 
 
+@pytest.mark.slow
 def test_a_worker_that_does_not_answer_in_time_is_killed_and_named(tmp_path):
     with pytest.raises(DemoWorkerError, match=r"worker \d \(pid \d+\).* did not answer within 0.0001 s"):
         collect_demos(TASK, 1, seed=0, env_kwargs=KWARGS, cache_dir=tmp_path, progress=False, num_workers=2,
