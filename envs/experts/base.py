@@ -31,6 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Bounded, Composite, Unbounded
 
 __all__ = [
     "Controller",
@@ -142,6 +143,12 @@ class ExpertPolicy(TensorDictModuleBase):
     et al. 2017) visit states off the expert's own path and record how the expert corrects from them, so a policy
     trained on the clean labels learns to recover. The noise is seeded per episode (a rollout stays a
     deterministic function of the env seed).
+
+    The controller is stateful (a phase clock, a planner's warm start, the noise stream), so every ``forward``
+    must be a step of the episode. ``spec`` (a ``Composite`` of every key ``forward`` writes) is what lets a
+    TorchRL ``Collector`` skip the extra policy call it otherwise makes on the first reset's output to find the
+    policy's output keys: that call advanced hammer's clock by one step in a collection's first episode only, so
+    one process and ``W`` workers (``envs/parallel_demos.py``, no such call) recorded different first demos.
     """
 
     def __init__(self, controller: Controller, env: Any, action_dim: int | None = None, action_noise: float = 0.0):
@@ -162,7 +169,19 @@ class ExpertPolicy(TensorDictModuleBase):
             spec = getattr(env, "action_spec", None)
             action_dim = int(spec.shape[-1]) if spec is not None else None
         self.action_dim = action_dim
+        self.spec = self.output_spec(controller, action_dim, self.action_noise) if action_dim is not None else None
         self._episode_index: int | None = None
+
+    @staticmethod
+    def output_spec(controller: Controller, action_dim: int, action_noise: float = 0.0) -> Composite:
+        """What ``forward`` writes: ``action`` ``[A]`` in ``[-1, 1]``, ``("expert", name)`` per extra and, with
+        execution noise, ``("expert", "clean_action")`` ``[A]`` (all float32, batch size ``()``)."""
+        spec = Composite(action=Bounded(-1.0, 1.0, shape=(action_dim,), dtype=torch.float32), shape=())
+        for name, shape in controller.extra_specs.items():
+            spec[("expert", name)] = Unbounded(shape=shape, dtype=torch.float32)
+        if action_noise:
+            spec[("expert", "clean_action")] = Bounded(-1.0, 1.0, shape=(action_dim,), dtype=torch.float32)
+        return spec
 
     @property
     def sim(self) -> Any:
