@@ -106,3 +106,10 @@ def test_composite_rejects_duplicate_keys_and_unwrapped():
         CompositeLoss(loss, [ReadsCondition()])
     with pytest.raises(ValueError):
         AuxiliaryLoss(ReadsCondition(), weight=-1)
+
+
+def test_composite_keys_are_the_union_and_repr_works():
+    _, loss, _ = _setup()
+    comp = CompositeLoss(loss, [AuxiliaryLoss(ReadsCondition(), 1.0)])  # an auxiliary without declared keys
+    assert comp.in_keys == loss.in_keys and comp.out_keys == ["loss_diffusion"]
+    assert "CompositeLoss" in repr(CompositeLoss(loss))  # TensorDictModuleBase's repr reads in_keys/out_keys

@@ -38,6 +38,13 @@ class AuxiliaryLoss(nn.Module):
         return self.weight * min(1.0, (step - self.start_step + 1) / self.ramp_steps)
 
 
+def _union(key_lists) -> list:
+    out = []
+    for keys in key_lists:
+        out.extend(k for k in keys if k not in out)
+    return out
+
+
 class CompositeLoss(LossModule):
     """Main loss + scheduled auxiliaries, one TensorDict with every ``loss_*`` key (summed by the trainer).
 
@@ -56,6 +63,19 @@ class CompositeLoss(LossModule):
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
+
+    @property
+    def in_keys(self) -> list:
+        """Every key the main loss and the auxiliaries read (first occurrence order)."""
+        return _union(m.in_keys for m in self._modules_with("in_keys"))
+
+    @property
+    def out_keys(self) -> list:
+        """Every key the main loss and the auxiliaries write (the ``weight_*`` diagnostics not included)."""
+        return _union(m.out_keys for m in self._modules_with("out_keys"))
+
+    def _modules_with(self, attr: str) -> list:
+        return [m for m in (self.main, *(a.loss_module for a in self.auxiliaries)) if hasattr(m, attr)]
 
     def set_step(self, step: int) -> None:
         """Tell the schedule which optimisation step comes next (called by the trainer); auxiliary losses with a
