@@ -291,3 +291,9 @@ def test_recipe_end_to_end_smoke(tmp_path, rl4d_cache):
         assert point["main_norm"] > 0 and point["aux_norm"] > 0 and voxel["aux_norm"] > 0  # both losses reach both
         assert result[label]["encoders.agent_pos"]["aux_norm"] == 0  # the world model never reads the state
     assert result["trained"]["global_encoder"]["main_norm"] != result["init"]["global_encoder"]["main_norm"]
+    # benchmarks/run_step_split.py times the parts of this run's own training step
+    spec = importlib.util.spec_from_file_location("split", Path(__file__).parents[1] / "benchmarks" / "run_step_split.py")
+    split = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(split)
+    medians = split.main([str(run_dir), "--steps", "1", "--batch_size", "4"])[str(run_dir)]
+    assert set(medians) == {"sample", "forward", "backward", "adamw"} and medians["backward"] > 0
