@@ -1,11 +1,11 @@
 """Multi-view renders of a ManiSkill env's current state for DiffuView pretraining data (``envs/multiview_data.py``).
 
-The ManiSkill counterpart of ``MultiViewRenderer`` (same interface: ``intrinsics``, ``default_pose()``,
-``render(poses)``, ``close()``). It renders exactly the way ``make_env`` renders a ManiSkill camera
-(``envs/maniskill_cameras.py``): the task's default sensor camera (``base_camera``, unmounted) is moved to each
-pose with ``set_local_pose`` and takes one picture, so V views of one state cost V pictures and no re-simulation,
-and a view at the default pose is ``make_env``'s observation of that state (tested). The sensor renders at the size
-it was built with (``make_env(..., image_size=...)``), so the env must be built at the dataset's image size.
+The ManiSkill hook of ``envs/multiview_renderer.py`` (the MuJoCo one: ``envs/multiview_mujoco.py``). It renders
+exactly the way ``make_env`` renders a ManiSkill camera (``envs/maniskill_cameras.py``): the task's default sensor
+camera (``base_camera``, unmounted) is moved to each pose with ``set_local_pose`` and takes one picture, so V views
+of one state cost V pictures and no re-simulation, and a view at the default pose is ``make_env``'s observation of
+that state (tested). The sensor renders at the size it was built with (``make_env(..., image_size=...)``), so the
+env must be built at the dataset's image size; it belongs to the env (closed with it, not by ``close()``).
 
 Depth is ManiSkill's ``minimal`` shader's: metric z-depth with a 1 mm resolution (int16 millimetres), 0 where no
 geometry was hit (ManiSkill's scene has a floor but no walls: views above the horizon see empty sky).
@@ -16,14 +16,14 @@ from __future__ import annotations
 import numpy as np
 
 from envs.cameras import CameraSpec, resolve_pose
-from envs.factory import get_sim
+from envs.multiview_renderer import MultiViewRendererBase
 
 __all__ = ["ManiSkillMultiViewRenderer"]
 
 _POSE_ATOL = 1e-4  # a pose read back from the renderer vs the one asked for (quaternion round trip, float32)
 
 
-class ManiSkillMultiViewRenderer:
+class ManiSkillMultiViewRenderer(MultiViewRendererBase):
     """Renders any OpenCV camera-to-world poses of a ManiSkill env's *current* state through its default sensor.
 
     Args:
@@ -34,13 +34,8 @@ class ManiSkillMultiViewRenderer:
     """
 
     def __init__(self, env, image_size: tuple[int, int], fovy: float | None = None) -> None:
-        if len(image_size) != 2 or min(int(s) for s in image_size) <= 0:
-            raise ValueError(f"image_size must be (H, W) with positive sizes, got {image_size}")
-        base = env.base_env
-        self.sim = get_sim(env)
-        self.task = env.task
-        self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.cameras = base.renderer  # the env's ManiSkillCameras: the one rendering path
+        super().__init__(env, image_size)
+        self.cameras = env.base_env.renderer  # the env's ManiSkillCameras: the one rendering path
         self.camera_name = self.task.default_camera
         if self.cameras.is_mounted(self.camera_name):
             raise ValueError(f"{self.task.name}'s default camera {self.camera_name!r} rides on the robot: it "
@@ -66,20 +61,12 @@ class ManiSkillMultiViewRenderer:
         spec = CameraSpec(name=self.camera_name)
         return resolve_pose(spec, self.cameras.config_pose(self.camera_name), self.task.workspace_center)
 
-    def render(self, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``poses [V, 4, 4]`` -> ``(rgb [V, H, W, 3] uint8, depth [V, H, W] float32 metres)`` of the current state."""
-        poses = np.asarray(poses, dtype=np.float32).reshape(-1, 4, 4)
-        h, w = self.image_size
-        rgb = np.empty((len(poses), h, w, 3), dtype=np.uint8)
-        depth = np.empty((len(poses), h, w), dtype=np.float32)
-        for v, pose in enumerate(poses):
-            rgb[v], depth[v], k, rendered = self.cameras.render(self.camera_name, pose, self.fovy)
-            if self._intrinsics is None:
-                self._intrinsics = k
-            if not (np.allclose(rendered, pose, atol=_POSE_ATOL) and np.allclose(k, self._intrinsics)):
-                raise RuntimeError(f"{self.task.name}: the sensor rendered another pose or field of view than "
-                                   f"asked for (pose off by {np.abs(rendered - pose).max():.2e})")
+    def render_view(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One picture; raises ``RuntimeError`` if the sensor rendered another pose or field of view."""
+        rgb, depth, k, rendered = self.cameras.render(self.camera_name, pose, self.fovy)
+        if self._intrinsics is None:
+            self._intrinsics = k
+        if not (np.allclose(rendered, pose, atol=_POSE_ATOL) and np.allclose(k, self._intrinsics)):
+            raise RuntimeError(f"{self.task.name}: the sensor rendered another pose or field of view than "
+                               f"asked for (pose off by {np.abs(rendered - pose).max():.2e})")
         return rgb, depth
-
-    def close(self) -> None:
-        """Nothing to free: the sensor belongs to the env (closed with it)."""
