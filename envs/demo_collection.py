@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import datetime
 import importlib
-import json
 import os
 import sys
 from collections.abc import Mapping
@@ -21,6 +20,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
 
 from envs.cache_files import (
     STORAGE_DIR,
@@ -155,13 +155,18 @@ def _rl4d_version() -> str:
 
 
 class _EpisodeSeedRecorder(TensorDictModuleBase):
-    """Runs the expert and writes the simulator's current ``episode_seed`` (int64 ``[1]``) beside the action."""
+    """Runs the expert and writes the simulator's current ``episode_seed`` (int64 ``[1]``) beside the action.
+
+    ``spec`` (the expert's outputs and ``episode_seed``) keeps the ``Collector`` from calling it once outside the
+    rollout, which would advance the expert's controller (see ``envs.experts.ExpertPolicy``)."""
 
     def __init__(self, expert):
         super().__init__()
         self.expert = expert
         self.in_keys = []
         self.out_keys = list(expert.out_keys) + ["episode_seed"]
+        self.spec = expert.spec.clone()
+        self.spec["episode_seed"] = Unbounded(shape=(1,), dtype=torch.int64)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         self.expert(tensordict)
@@ -245,6 +250,11 @@ def collect_demos(
     ``RuntimeError`` saying how many succeeded. A cache folder with the same key is reused (after checking it);
     ``rebuild=True`` replaces it. Same arguments -> identical demos.
 
+    Without a folder of that key, a cached set of the same episodes (every config field equal but the observations)
+    spares the expert (``envs/demo_reuse.py``): one with more observations is returned as it is; one with fewer
+    (DP3's point clouds when DP4 asks for RGB-D too) is replayed with ``env_kwargs`` from its episode seeds,
+    checked against its cached columns (a mismatch: one warning, then the expert runs) and cached under the new key.
+
     With ``stop_after_success=True`` each stored episode ends at the step where its success has been held for
     ``min_success_steps`` steps (the rest of the env episode is dropped): several MetaWorld scripted policies
     succeed and then undo it before the episode's end (see docs/data.md), which is poor imitation data.
@@ -286,11 +296,15 @@ def collect_demos(
     target = task_dir / key
     if target.exists() and not rebuild:
         return DemoDataset.load(target)
-    superset = None if rebuild else _cached_superset(task_dir, config)
+    # the same episodes cached with other observations: read them, or replay them (envs/demo_reuse.py)
+    from envs.demo_reuse import cached_superset, replay_source, write_replayed
+
+    superset = None if rebuild else cached_superset(task_dir, config)
     if superset is not None:
         if progress:
             print(f"[rl4d] demos: reusing {superset} (the same episodes, recorded with more observations)")
         return DemoDataset.load(superset)
+    source = None if rebuild else replay_source(task_dir, config)
 
     made_task_dir = not task_dir.exists()
     task_dir.mkdir(parents=True, exist_ok=True)
@@ -300,8 +314,10 @@ def collect_demos(
     try:
         with cache_write(tmp, "demo cache", target):
             try:
-                metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress, int(num_workers),
-                                         worker_timeout_s)
+                metadata = None if source is None else write_replayed(tmp, source, config, env_kwargs, progress)
+                if metadata is None:
+                    metadata = _collect_into(tmp, task, config, env_kwargs, max_attempts, progress, int(num_workers),
+                                             worker_timeout_s)
                 metadata["key"] = key
                 publish_folder(tmp, target, metadata, DemoDataset.load)
             except FileNotFoundError as err:
@@ -314,26 +330,6 @@ def collect_demos(
         if made_task_dir and task_dir.is_dir() and not any(task_dir.iterdir()):
             task_dir.rmdir()  # a failed first collection (e.g. an env that cannot be built) leaves no folder
     return DemoDataset.load(target)
-
-
-def _cached_superset(task_dir: Path, config: dict) -> Path | None:
-    """A cached demo folder of the same episodes whose observations include ``config``'s, or None.
-
-    Observations are rendered from the simulator state and consume no randomness, so a column of such a set
-    equals the column a fresh collection would record (tests/test_demos.py checks it); reusing it spares the
-    expert's run (minutes per episode for the pen MPC). Its extra columns are simply not read."""
-    wanted = set(config["env_kwargs"].get("observations", ()))
-    rest = {**config, "env_kwargs": {k: v for k, v in config["env_kwargs"].items() if k != "observations"}}
-    for meta_path in sorted(task_dir.glob("*/metadata.json")):
-        try:
-            other = json.loads(meta_path.read_text())["config"]
-        except (OSError, ValueError, KeyError, TypeError):
-            continue  # a broken folder is reported when it is asked for by its own key, not here
-        kwargs = dict(other.get("env_kwargs", {}))
-        observations = set(kwargs.pop("observations", ()))
-        if wanted and wanted <= observations and {**other, "env_kwargs": kwargs} == rest:
-            return meta_path.parent
-    return None
 
 
 def _collect_into(

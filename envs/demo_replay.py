@@ -16,7 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from envs.demo_collection import _episode_rows, _make_env, _obs_keys
 from envs.experts.base import get_sim
 
-__all__ = ["replay_episode"]
+__all__ = ["replay_episode", "replay_in_env"]
 
 
 class _ActionReplayer(TensorDictModuleBase):
@@ -43,23 +43,25 @@ def replay_episode(
 ) -> TensorDict:
     """Re-run ``actions`` ``[L, A]`` from the initial state of ``episode_seed``; returns rows ``[L + 1]`` in the
     demo layout (observations re-rendered with ``env_kwargs``, e.g. other cameras)."""
-    env_kwargs = dict(env_kwargs or {})
+    env = _make_env(task, 0, dict(env_kwargs or {}))
+    try:
+        return replay_in_env(env, episode_seed, actions)
+    finally:
+        env.close()
+
+
+def replay_in_env(env, episode_seed: int, actions: torch.Tensor | np.ndarray | Sequence) -> TensorDict:
+    """:func:`replay_episode` in an env already built (one env can replay many episodes: building one that
+    renders takes seconds)."""
     actions = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
     if actions.ndim != 2 or actions.shape[0] < 1:
         raise ValueError(f"actions must be [L, A] with L >= 1, got shape {tuple(actions.shape)}")
-    env = _make_env(task, 0, env_kwargs)
-    try:
-        env.set_next_episode_seed(int(episode_seed))
-        obs_keys = _obs_keys(env)
-        traj = env.rollout(
-            actions.shape[0], _ActionReplayer(actions), auto_reset=True, break_when_any_done=False
-        )
-        if traj.shape[0] != actions.shape[0]:
-            raise RuntimeError(f"replay stopped after {traj.shape[0]} of {actions.shape[0]} actions")
-        started = int(get_sim(env).episode_seed)
-        if started != int(episode_seed):
-            raise RuntimeError(f"replay started from episode seed {started}, wanted {episode_seed}")
-        rows = _episode_rows(traj, obs_keys, [], episode=0)
-    finally:
-        env.close()
-    return rows
+    env.set_next_episode_seed(int(episode_seed))
+    obs_keys = _obs_keys(env)
+    traj = env.rollout(actions.shape[0], _ActionReplayer(actions), auto_reset=True, break_when_any_done=False)
+    if traj.shape[0] != actions.shape[0]:
+        raise RuntimeError(f"replay stopped after {traj.shape[0]} of {actions.shape[0]} actions")
+    started = int(get_sim(env).episode_seed)
+    if started != int(episode_seed):
+        raise RuntimeError(f"replay started from episode seed {started}, wanted {episode_seed}")
+    return _episode_rows(traj, obs_keys, [], episode=0)

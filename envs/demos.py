@@ -2,7 +2,8 @@
 
 This module is the one import for all of it; the parts live by responsibility in ``envs/demo_dataset.py``
 (``DemoDataset``: open and check a cached folder), ``envs/demo_collection.py`` (``collect_demos`` and its cache
-key) and ``envs/demo_replay.py`` (``replay_episode``).
+key), ``envs/demo_replay.py`` (``replay_episode``) and ``envs/demo_reuse.py`` (a request served from a cached set
+of the same episodes with other observations: read as it is, or replayed).
 
 Layout (docs/CONVENTIONS.md, "Demonstrations"): one row per transition, rows grouped by episode::
 
