@@ -12,16 +12,16 @@ collector's policy in the parent only copies it to ``action``)::
 
 A rollout is a deterministic function of its episode seed (``envs.experts.ExpertPolicy`` seeds the controller and
 the DART noise from it), so attempt i is the episode the single-process collection plays as its attempt i, and
-keeping the first ``num_episodes`` successes in attempt order keeps the same demos. A worker that dies raises
-:class:`DemoWorkerError` naming it (index, pid, signal); one that does not answer within ``step_timeout_s`` is
-killed and named the same way.
+keeping the first ``num_episodes`` successes in attempt order keeps the same demos (the single process's
+``Collector`` must not call the expert outside the rollout either: ``envs.experts.ExpertPolicy.spec``). The workers
+are watched by ``common.env_workers.WatchedParallelEnv``, as the evaluation's are: a worker that cannot build its
+env or dies raises ``EnvWorkerDied`` naming it (index, pid, signal), one that does not answer within
+``step_timeout_s`` is killed and raises ``EnvWorkerHung``; both are ``RunFailure``s (one line from a recipe).
 """
 
 from __future__ import annotations
 
 import logging
-import signal
-import time
 from collections.abc import Iterator
 
 import numpy as np
@@ -29,22 +29,28 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import ParallelEnv, TransformedEnv
+from torchrl.envs import TransformedEnv
 from torchrl.envs.transforms import Transform
 
-__all__ = ["DEMO_KEY", "DemoWorkerError", "ExpertAttempts", "attempt_episode_seeds", "parallel_attempts"]
+from common.env_workers import (
+    EnvWorkerDied,
+    EnvWorkerHung,
+    WatchedParallelEnv,
+    dead_worker_error,
+    worker_processes,
+)
+
+__all__ = ["DEMO_KEY", "ExpertAttempts", "attempt_episode_seeds", "parallel_attempts"]
 
 DEMO_KEY = "demo"
 """Root of the entries :class:`ExpertAttempts` adds to the observation: ``("demo", "attempt")`` int64 ``[1]``,
 ``("demo", "expert_action")`` float32 ``[A]`` (the action to execute next; zeros after the episode's last step)."""
 ATTEMPT = (DEMO_KEY, "attempt")
 EXPERT_ACTION = (DEMO_KEY, "expert_action")
+WHAT = "demo collection"
+"""How the worker errors name what stopped."""
 SEED_BOUND = 2**31 - 1
 """``TaskEnv`` draws each episode seed as ``rng.integers(0, SEED_BOUND)`` from ``np.random.default_rng(seed)``."""
-
-
-class DemoWorkerError(RuntimeError):
-    """A demo-collection worker process died or hung; the message names it (index, pid, what happened)."""
 
 
 def attempt_episode_seeds(seed: int, count: int) -> list[int]:
@@ -106,12 +112,12 @@ class ExpertAttempts(Transform):
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         spec = observation_spec.clone()
-        action = self.parent.full_action_spec["action"]
-        spec[EXPERT_ACTION] = Unbounded(shape=action.shape, dtype=torch.float32, device=spec.device)
-        for name, shape in self.expert.controller.extra_specs.items():
-            spec[("expert", name)] = Unbounded(shape=shape, dtype=torch.float32, device=spec.device)
-        if self.expert.action_noise:
-            spec[("expert", "clean_action")] = Unbounded(shape=action.shape, dtype=torch.float32, device=spec.device)
+        outputs = self.expert.spec.clone()  # action, ("expert", name) extras, clean_action with noise
+        outputs = outputs if spec.device is None else outputs.to(spec.device)
+        spec[EXPERT_ACTION] = outputs["action"]
+        for key in outputs.keys(True, True):
+            if key != "action":
+                spec[key] = outputs[key]
         spec["episode_seed"] = Unbounded(shape=(1,), dtype=torch.int64, device=spec.device)
         spec[ATTEMPT] = Unbounded(shape=(1,), dtype=torch.int64, device=spec.device)
         return spec
@@ -141,69 +147,6 @@ def _worker_env(task: str, seed: int, env_kwargs: dict, action_noise: float, cou
     return _DemoWorkerEnv(env, ExpertAttempts(expert, seed, counter), auto_unwrap=False)
 
 
-class _WatchedWorkers(ParallelEnv):
-    """A ``ParallelEnv`` that waits at most ``step_timeout_s`` for a reset or step (TorchRL's own wait, its limit
-    lowered on this env only once the workers are up, as ``agents.env_workers.WatchedParallelEnv`` does for
-    evaluation), kills the workers that did not answer, and turns a dead or hung worker into one
-    :class:`DemoWorkerError` line."""
-
-    def __init__(self, *args, step_timeout_s: float, **kwargs) -> None:
-        self.step_timeout_s = float(step_timeout_s)
-        self.processes: list[tuple[int, object]] = []
-        super().__init__(*args, **kwargs)
-
-    def _start_workers(self) -> None:
-        try:
-            super()._start_workers()
-        except Exception as err:  # TorchRL has shut the others down; the worker printed its traceback above
-            lines = [line.strip() for line in str(err).strip().splitlines() if line.strip()] or [repr(err)]
-            said = lines[0] if len(lines) == 1 else f"{lines[0]} ... {lines[-1]}"
-            raise DemoWorkerError(f"demo collection stopped: a worker could not build its env or expert ({said}); "
-                                  "its traceback is printed above") from err
-        self.BATCHED_PIPE_TIMEOUT = self.step_timeout_s
-        self.processes = [(p.pid, p._popen) for p in self._workers]  # Popen keeps the exit code after close()
-
-    def _wait_for_workers(self, workers_range) -> None:
-        start = time.monotonic()
-        try:
-            super()._wait_for_workers(workers_range)
-        except RuntimeError as err:
-            if time.monotonic() - start < self.BATCHED_PIPE_TIMEOUT:
-                raise
-            waited_for = list(workers_range)
-            flags, slots = getattr(self, "_shm_done_flags", None), getattr(self, "_worker_indices", None)
-            if self._use_buffers and flags is not None and slots is not None:  # those that did not flag done
-                waited_for = [i for i in waited_for if not flags[slots[i]]] or waited_for
-            hung = []
-            for i in waited_for:
-                process = self._workers[i]
-                hung.append(f"worker {i} (pid {process.pid})")
-                if process.is_alive():
-                    process.kill()
-            self._timeout = min(self._timeout, 1.0)
-            raise DemoWorkerError(f"demo collection stopped: {', '.join(hung)} did not answer within "
-                                  f"{self.BATCHED_PIPE_TIMEOUT:g} s and {'was' if len(hung) == 1 else 'were'} killed "
-                                  "(raise collect_demos' worker_timeout_s if the expert is only slow)") from err
-
-    def dead_worker_error(self) -> DemoWorkerError | None:
-        """One error naming the workers that ended abnormally (those TorchRL terminated after the first death only
-        when no other one is); None when every worker is fine."""
-        ended = [(i, pid, code) for i, (pid, popen) in enumerate(self.processes)
-                 if (code := popen.poll()) not in (None, 0)]
-        first = [w for w in ended if w[2] != -signal.SIGTERM] or ended
-        if not first:
-            return None
-
-        def how(code: int) -> str:
-            try:
-                return f"was killed by {signal.Signals(-code).name}" if code < 0 else f"exited with status {code}"
-            except ValueError:
-                return f"was killed by signal {-code}"
-
-        return DemoWorkerError("demo collection stopped: " + ", ".join(
-            f"worker {i} (pid {pid}) {how(code)}" for i, pid, code in first) + "; nothing was cached, run again")
-
-
 class _CopyExpertAction(TensorDictModuleBase):
     """The collector's policy: the action is the one the expert wrote into the observation in the worker."""
 
@@ -224,21 +167,25 @@ def parallel_attempts(task: str, seed: int, env_kwargs: dict, action_noise: floa
     import multiprocessing
 
     counter = multiprocessing.get_context("spawn").Value("q", 0)
-    env = _WatchedWorkers(num_workers, _worker_env, mp_start_method="spawn", step_timeout_s=step_timeout_s,
-                          create_env_kwargs=[{"task": task, "seed": seed, "env_kwargs": env_kwargs,
-                                              "action_noise": action_noise, "counter": counter}] * num_workers,
-                          metadata_from_workers=True)  # a list: TorchRL would deep-copy one dict, counter included
     try:
-        info = _checked(env, lambda: env.collection_info()[0])
+        env = WatchedParallelEnv(num_workers, _worker_env, mp_start_method="spawn", step_timeout_s=step_timeout_s,
+                                 create_env_kwargs=[{"task": task, "seed": seed, "env_kwargs": env_kwargs,
+                                                     "action_noise": action_noise, "counter": counter}] * num_workers,
+                                 metadata_from_workers=True)  # a list: TorchRL would deep-copy one dict and counter
+    except EnvWorkerDied as err:  # a worker could not build its env or expert
+        raise EnvWorkerDied(f"{WHAT} stopped: {err}") from err
+    workers = worker_processes(env)  # noted now: TorchRL forgets its worker list when one dies
+    try:
+        info = _checked(workers, lambda: env.collection_info()[0])
         info["obs_keys"] = [k for k in env.observation_spec.keys(True, True)
                             if (k if isinstance(k, str) else k[0]) not in (DEMO_KEY, "expert", "episode_seed")]
     except BaseException:
         _close_after_failure(env)
         raise
-    return info, _attempts_in_order(env, info["max_steps"], num_workers)
+    return info, _attempts_in_order(env, workers, info["max_steps"], num_workers)
 
 
-def _close_after_failure(env: _WatchedWorkers) -> None:
+def _close_after_failure(env: WatchedParallelEnv) -> None:
     """Close workers a failure may have left half shut down, without hiding that failure behind TorchRL's own
     complaint about them."""
     try:
@@ -247,31 +194,36 @@ def _close_after_failure(env: _WatchedWorkers) -> None:
         logging.getLogger(__name__).debug("closing the failed demo workers: %s", err)
 
 
-def _checked(env: _WatchedWorkers, run):
+def _checked(workers: list, run):
+    """``run()``, with a hung or dead worker (``workers`` from ``worker_processes``) as one line saying that
+    nothing was cached."""
     try:
         return run()
-    except DemoWorkerError:
-        raise
+    except EnvWorkerHung as err:
+        raise EnvWorkerHung(f"{WHAT} stopped: {err} (raise collect_demos' worker_timeout_s if the expert is only "
+                            "slow); nothing was cached") from err
     except Exception as err:
-        died = env.dead_worker_error()
+        died = dead_worker_error(workers, WHAT)
         if died is not None:
-            raise died from err
+            raise EnvWorkerDied(f"{died}; nothing was cached, run again") from err
         raise
 
 
-def _attempts_in_order(env: _WatchedWorkers, max_steps: int, num_workers: int) -> Iterator[TensorDictBase]:
+def _attempts_in_order(env: WatchedParallelEnv, workers: list, max_steps: int,
+                       num_workers: int) -> Iterator[TensorDictBase]:
     from torchrl.collectors import Collector
     from torchrl.collectors.utils import split_trajectories
 
     collector, failed = None, True
     try:
-        collector = Collector(env, _CopyExpertAction(), frames_per_batch=num_workers * max_steps, total_frames=-1)
+        collector = _checked(workers, lambda: Collector(env, _CopyExpertAction(), total_frames=-1,  # resets env
+                                                        frames_per_batch=num_workers * max_steps))
         batches = iter(collector)
         pending: dict[int, list[TensorDictBase]] = {}  # trajectory id -> its pieces so far
         finished: dict[int, TensorDictBase] = {}  # attempt -> its trajectory, until its turn comes
         next_attempt = 0
         while True:
-            batch = _checked(env, lambda: next(batches))
+            batch = _checked(workers, lambda: next(batches))
             for padded in split_trajectories(batch, trajectory_key=("collector", "traj_ids")):
                 piece = padded[padded.get(("collector", "mask"))].exclude(("collector", "mask"))
                 traj_id = int(piece.get(("collector", "traj_ids"))[0])

@@ -14,6 +14,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from common.run_failure import RunFailure  # defined below envs and agents, so both raise it
+
 __all__ = ["ConfigError", "MissingInputError", "RunFailure", "UserError", "is_disk_full", "is_run_failure",
            "is_user_error", "run_cli"]
 
@@ -28,11 +30,6 @@ class ConfigError(UserError, ValueError):
 
 class MissingInputError(UserError, FileNotFoundError):
     """A file or folder named by the config does not exist."""
-
-
-class RunFailure(Exception):
-    """Not a bug and not a bad input: something outside the program stopped the run (a full disk, a killed worker
-    process). The message says what happened, what on disk is intact and how to go on."""
 
 
 def is_disk_full(err: BaseException) -> bool:
