@@ -79,12 +79,14 @@ def restore_policy(run_dir: str | Path, which: str = "ema", device: str | torch.
 @dataclass
 class TrainingParts:
     """What a run trained with, rebuilt from its run dir: the agent's parts (``policy``, ``loss`` with its auxiliary
-    modules, sampler keys), the validated config, the demonstrations and the checkpoint the weights came from."""
+    modules, sampler keys), the validated config, the demonstrations, the checkpoint the weights came from and the
+    observation keys the demos were collected with (the agent's plus its clock keys)."""
 
     parts: Any
     cfg: Any
     demos: Any
     checkpoint: Path
+    data_keys: tuple[str, ...] = ()
 
 
 def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingParts:
@@ -113,4 +115,4 @@ def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingPart
     else:
         parts.policy.load_state_dict(saved_state(checkpoint, "model."), strict=True)
         parts.loss.load_state_dict(saved_state(checkpoint, "loss."), strict=True)  # holds the policy's modules too
-    return TrainingParts(parts, cfg, demos, checkpoint)
+    return TrainingParts(parts, cfg, demos, checkpoint, data_keys)

@@ -297,3 +297,11 @@ def test_recipe_end_to_end_smoke(tmp_path, rl4d_cache):
     spec.loader.exec_module(split)
     medians = split.main([str(run_dir), "--steps", "1", "--batch_size", "4"])[str(run_dir)]
     assert set(medians) == {"sample", "forward", "backward", "adamw"} and medians["backward"] > 0
+    # scripts/heldout_loss.py: the diffusion loss on the run's demos vs on fresh demos of another demo seed
+    spec = importlib.util.spec_from_file_location("heldout", Path(__file__).parents[1] / "scripts" / "heldout_loss.py")
+    heldout = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(heldout)
+    losses = heldout.main([str(run_dir), "--episodes", "1", "--batches", "1", "--batch_size", "4"])[str(run_dir)]
+    assert losses["train"] > 0 and losses["heldout"] > 0 and losses["train"] != losses["heldout"]
+    with pytest.raises(ValueError, match="own demo seed"):
+        heldout.main([str(run_dir), "--demo_seed", "0", "--episodes", "1", "--batches", "1"])
