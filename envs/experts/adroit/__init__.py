@@ -36,8 +36,8 @@ __all__ = [
 ]
 
 #: Part of the demo cache key (``envs.demos``), per task: bump a task's entry when its controller changes what it does.
-EXPERT_VERSION = {"adroit/door": "adroit-1", "adroit/hammer": "adroit-1", "adroit/relocate": "adroit-1",
-                  "adroit/pen": "adroit-pen-3"}
+EXPERT_VERSION = {"adroit/door": "adroit-2", "adroit/hammer": "adroit-2", "adroit/relocate": "adroit-2",
+                  "adroit/pen": "adroit-pen-4"}
 #: DART execution-noise std of each task's demos by default (``envs.demos.default_action_noise``; recipes use it when
 #: ``--data.action_noise`` is not given). Measured: the hammer expert succeeds in 87 % of episodes at std 0.05 (100 % at
 #: 0) and DP3 trained on its std-0.05 demos beat clean demos (28 % vs 5 % on 60 validation episodes); door 8/8 at 0.05.
@@ -45,6 +45,8 @@ EXPERT_VERSION = {"adroit/door": "adroit-1", "adroit/hammer": "adroit-1", "adroi
 DEMO_ACTION_NOISE = {"adroit/hammer": 0.05, "adroit/door": 0.05}
 # pen-2: 48 x 2 plans per step (was 24 x 1) and holds the pen once it has been at the goal (hold_after);
 # pen-3: rehearses each episode up to 3 times and plays back the first that succeeds (envs/experts/rehearsal.py).
+# adroit-2 / pen-4: a single-process collection's first episode no longer starts one expert step (and one DART draw)
+# ahead: TorchRL's Collector probed the stateful expert once before the rollout (fixed by ExpertPolicy.spec, 2b5243d).
 
 
 def _relocate(task_name: str, env: Any) -> Controller:
