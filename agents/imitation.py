@@ -268,6 +268,7 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
 
     from agents.evaluation import Evaluator, results_table, summarize_runs
     from agents.receding_horizon import RecedingHorizonPolicy
+    from agents.run_demos import run_demos, write_demo_record
     from agents.training import RunLogger, StepSeededBatches, Trainer, config_to_dict, distributed
     from agents.training.trainer import apply_num_threads, resolve_device, seed_everything
     from encoders.clock import clock_keys
@@ -285,7 +286,11 @@ def _run_claimed(cfg: ImitationConfig, build_agent: Callable[..., AgentParts], d
     # 1. demonstrations (cached by task, observations, sizes, episodes and seed)
     t0 = time.perf_counter()
     with distributed.main_first():  # under torchrun rank 0 collects and caches, the others then read the cache
-        demos = training_demos(cfg, data_keys, rebuild=cfg.data.rebuild and distributed.is_main())
+        # a resume trains on the demos the run recorded (agents/run_demos.py), a new run on its config's
+        demos = run_demos(run_dir, cfg, data_keys, rebuild=cfg.data.rebuild and distributed.is_main(),
+                          use_record=bool(cfg.train.resume))
+    if distributed.is_main():
+        write_demo_record(run_dir, demos)
     timings["demos_s"] = time.perf_counter() - t0
 
     # 2. agent, normalisers fitted on the demonstrations

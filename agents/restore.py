@@ -94,7 +94,8 @@ def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingPart
     checkpoint, and its demonstrations (from the demo cache, collected again if missing): for diagnostics of
     training itself, e.g. ``scripts/loss_gradient_share.py``. ``initial=True``: the same agent as it was before its
     first step instead (seeded with ``train.seed``, normalisers fitted on the demos)."""
-    from agents.imitation import training_demos, with_default_action_noise
+    from agents.imitation import with_default_action_noise
+    from agents.run_demos import run_demos
     from agents.training.checkpoint import CheckpointManager, saved_state
     from agents.training.config import load_config
     from encoders.clock import clock_keys
@@ -106,7 +107,7 @@ def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingPart
     if checkpoint is None:
         raise FileNotFoundError(f"no checkpoint in {run_dir}/checkpoints")
     data_keys = tuple(dict.fromkeys([*spec.data_keys, *clock_keys(cfg.model)]))
-    demos = training_demos(cfg, data_keys)
+    demos = run_demos(run_dir, cfg, data_keys)  # the demos it trained on (its demos.json), not today's
     shapes = {k: tuple(demos.data[k].shape[1:]) for k in data_keys}
     torch.manual_seed(cfg.train.seed)
     parts = spec.restore_builder()(cfg.model, shapes, int(demos.data["action"].shape[-1]), task=cfg.task)
