@@ -83,7 +83,7 @@ def run_demos(run_dir: str | os.PathLike, cfg: Any, data_keys: Sequence[str], re
             demos = DemoDataset.load(recorded)
         except (FileNotFoundError, ValueError):
             demos = None
-        if demos is not None and not _differences(record, demos):
+        if demos is not None and set(data_keys) <= set(demos.data.keys()) and not _differences(record, demos):
             return demos
     demos = training_demos(cfg, data_keys)
     changed = _differences(record, demos)
