@@ -42,10 +42,10 @@ from tensordict import TensorDictBase
 from torch import nn
 from torchrl.envs import EnvBase, InitTracker, SerialEnv, TransformedEnv
 
-from agents.env_workers import EnvWorkerHung, WatchedParallelEnv, dead_worker_error, worker_processes
 from agents.run_variants import variant_labels
 from agents.training import distributed
 from agents.training.config import EvalConfig
+from common.env_workers import EnvWorkerHung, WatchedParallelEnv, dead_worker_error, worker_processes
 
 if TYPE_CHECKING:
     from typing_extensions import Self
@@ -139,8 +139,8 @@ class Evaluator:
         device: device of the policy (the envs stay on their own device).
         progress: a tqdm bar on stderr, updated after each wave (episodes done, successes so far).
 
-    A ``ParallelEnv`` worker that dies mid-evaluation raises :class:`agents.env_workers.EnvWorkerDied` naming it,
-    one that hangs longer than ``cfg.step_timeout_s`` in a reset or step :class:`agents.env_workers.EnvWorkerHung`;
+    A ``ParallelEnv`` worker that dies mid-evaluation raises :class:`common.env_workers.EnvWorkerDied` naming it,
+    one that hangs longer than ``cfg.step_timeout_s`` in a reset or step :class:`common.env_workers.EnvWorkerHung`;
     after any failure the env copies are dropped (and rebuilt by the next call).
     """
 
