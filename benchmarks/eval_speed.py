@@ -22,6 +22,7 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless: before anything imports mujoco (the restore may, before envs)
 
 
 def main(argv: list[str] | None = None) -> dict:
