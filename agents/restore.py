@@ -89,6 +89,19 @@ class TrainingParts:
     data_keys: tuple[str, ...] = ()
 
 
+def window_sampler(parts: Any, demos: Any, batch_size: int, seed: int, next_obs: bool = True):
+    """A ``WindowSampler`` over ``demos`` cut the way the agent ``parts`` trained (its history, horizon, action
+    steps and observation keys; ``next_obs`` adds the next-frame keys an auxiliary loss reads, if any): what the
+    diagnostics of a restored run (``scripts/``, ``benchmarks/``) draw their windows from."""
+    from envs.window_sampler import WindowSampler
+
+    policy = parts.policy
+    next_keys = list(parts.next_obs_keys or []) if next_obs else []
+    return WindowSampler(demos, n_obs_steps=policy.n_obs_steps, horizon=policy.horizon, keys=list(parts.sampler_keys),
+                         next_obs=next_keys or False, batch_size=batch_size, seed=seed,
+                         n_action_steps=policy.n_action_steps)
+
+
 def restore_training(run_dir: str | Path, initial: bool = False) -> TrainingParts:
     """The run's policy *and* loss modules (a world model's heads too) with the raw (not EMA) weights of its newest
     checkpoint, and its demonstrations (from the demo cache, collected again if missing): for diagnostics of

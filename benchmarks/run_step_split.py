@@ -28,17 +28,13 @@ class _RunStep:
     """One run's agent, window sampler and AdamW; ``time_step()`` -> seconds per part of one training step."""
 
     def __init__(self, run_dir: str, batch_size: int, seed: int):
-        from agents.restore import restore_training
-        from envs.window_sampler import WindowSampler
+        from agents.restore import restore_training, window_sampler
 
         restored = restore_training(run_dir, initial=True)
-        policy, self.loss = restored.parts.policy, restored.parts.loss
+        self.loss = restored.parts.loss
         if hasattr(self.loss, "set_step"):
             self.loss.set_step(10**9)  # every auxiliary on (past warm-ups, the 4D loss included)
-        self.sampler = WindowSampler(
-            restored.demos, n_obs_steps=policy.n_obs_steps, horizon=policy.horizon,
-            keys=list(restored.parts.sampler_keys), next_obs=list(restored.parts.next_obs_keys or []) or False,
-            batch_size=batch_size, seed=seed, n_action_steps=policy.n_action_steps)
+        self.sampler = window_sampler(restored.parts, restored.demos, batch_size, seed)
         self.optimizer = torch.optim.AdamW([p for p in self.loss.parameters() if p.requires_grad], lr=1e-4)
         self.generator = torch.Generator().manual_seed(seed)
         self.batch_size = batch_size

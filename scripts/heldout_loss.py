@@ -27,12 +27,9 @@ MAIN_LOSS = "loss_diffusion"
 
 def mean_diffusion_loss(parts, demos, batches: int, batch_size: int, seed: int) -> float:
     """Mean of the main (diffusion) loss over ``batches`` batches of windows of ``demos``, noise fixed by ``seed``."""
-    from envs.window_sampler import WindowSampler
+    from agents.restore import window_sampler
 
-    policy = parts.policy
-    sampler = WindowSampler(demos, n_obs_steps=policy.n_obs_steps, horizon=policy.horizon,
-                            keys=list(parts.sampler_keys), next_obs=False, batch_size=batch_size, seed=seed,
-                            n_action_steps=policy.n_action_steps)
+    sampler = window_sampler(parts, demos, batch_size, seed, next_obs=False)
     main = parts.loss.main if hasattr(parts.loss, "main") else parts.loss
     generator = torch.Generator().manual_seed(seed)
     total = 0.0

@@ -23,8 +23,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import torch
 from torch import nn
 
-from agents.restore import restore_training
-from envs.window_sampler import WindowSampler
+from agents.restore import restore_training, window_sampler
 
 MAIN_LOSS = "loss_diffusion"
 
@@ -47,9 +46,7 @@ def gradient_share(parts, demos, batches: int, batch_size: int, seed: int) -> di
     """Per encoder group: mean gradient norms of the main and the auxiliary losses, and their mean cosine."""
     policy, loss = parts.policy, parts.loss
     loss.set_step(10**9)  # every auxiliary at its full weight (past warm-ups and ramps)
-    sampler = WindowSampler(demos, n_obs_steps=policy.n_obs_steps, horizon=policy.horizon,
-                            keys=list(parts.sampler_keys), next_obs=list(parts.next_obs_keys or []) or False,
-                            batch_size=batch_size, seed=seed, n_action_steps=policy.n_action_steps)
+    sampler = window_sampler(parts, demos, batch_size, seed)
     groups = encoder_groups(policy)
     out = {name: {"main_norm": 0.0, "aux_norm": 0.0, "cosine": 0.0} for name in groups}
     generator = torch.Generator().manual_seed(seed)
