@@ -61,6 +61,9 @@ class DP4Config(DP3Config):
     lambda_3d: float = 0.1
     lambda_4d: float = 0.1
     world_model_weight: float = 1.0       # AuxiliaryLoss weight on top of the lambdas
+    world_model_decay_start: int | None = None  # from this step the weight falls linearly to 0 (None: never)
+    world_model_decay_steps: int = 1000   # over this many steps (0: off at once); then the world model is skipped
+    world_model_trains_point_encoder: bool = True  # False: its gradient stops at the point encoder (voxel CNN only)
     dynamics_start_step: int = 500        # the 4D loss is off before this step (paper: 500)
     render_subbatch: int | None = 8       # samples rendered per step (None = the whole batch)
     render_size: tuple[int, int] | None = (64, 64)  # render (and supervision) resolution; None = native
@@ -79,6 +82,10 @@ class DP4Config(DP3Config):
         if not self.global_condition and self.world_model == "none":
             raise ValueError("global_condition=False with world_model='none' leaves the voxel encoder unused (that is "
                              "DP3: run recipes/dp3.py)")
+        if self.world_model_decay_steps < 0:
+            raise ValueError(f"world_model_decay_steps must be >= 0, got {self.world_model_decay_steps}")
+        if self.world_model_decay_start is not None and self.world_model_decay_start < 0:
+            raise ValueError(f"world_model_decay_start must be >= 0 or None, got {self.world_model_decay_start}")
         if self.dynamics_start_step < 0:
             raise ValueError(f"dynamics_start_step must be >= 0, got {self.dynamics_start_step}")
         if self.render_subbatch is not None and self.render_subbatch < 1:
@@ -169,7 +176,8 @@ def make_dp4_agent(cfg: DP4Config, obs_spec_or_shapes, action_dim: int,
     auxiliaries: list[AuxiliaryLoss] = []
     if cfg.world_model != "none":
         auxiliaries.append(AuxiliaryLoss(make_world_model_loss(cfg, encoder, action_dim, (box_min, box_max)),
-                                         weight=cfg.world_model_weight))
+                                         weight=cfg.world_model_weight, decay_start=cfg.world_model_decay_start,
+                                         decay_steps=cfg.world_model_decay_steps))
     return policy, DP4Loss(diffusion, auxiliaries)
 
 
@@ -192,6 +200,7 @@ def make_world_model_loss(cfg: DP4Config, encoder: DP4ObservationEncoder, action
         lambda_3d=cfg.lambda_3d, lambda_4d=cfg.lambda_4d if dynamics else 0.0,
         dynamics_start_step=cfg.dynamics_start_step if dynamics else NEVER,
         render_subbatch=cfg.render_subbatch, render_size=cfg.render_size,
+        train_local_encoder=cfg.world_model_trains_point_encoder,
     )
 
 

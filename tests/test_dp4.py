@@ -128,6 +128,33 @@ def test_world_model_gradients_reach_point_and_voxel_encoders(frames):
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.noise_net.parameters())
 
 
+def test_world_model_kept_out_of_the_point_encoder(frames):
+    torch.manual_seed(0)
+    policy, loss = build(tiny_cfg(world_model_trains_point_encoder=False), frames)
+    loss.train()
+    loss.set_step(10)
+    out = loss(make_batch(frames))
+    (out["loss_gaussian_rgb"] + out["loss_dynamics_rgb"]).backward()
+    enc = policy.obs_encoder
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in enc.local_encoder.parameters())
+    assert enc.global_encoder.stem[0][0].weight.grad.abs().sum() > 0
+
+
+def test_world_model_weight_decays_and_then_the_world_model_is_skipped(frames):
+    torch.manual_seed(0)
+    _, loss = build(tiny_cfg(world_model_decay_start=4, world_model_decay_steps=1), frames)
+    loss.train()
+    batch = make_batch(frames)
+    loss.set_step(4)
+    half = loss(batch.clone())
+    assert half["weight_gaussian_rgb"] == 0.5 and half["loss_gaussian_rgb"] > 0
+    loss.set_step(5)
+    off = loss(batch.clone())
+    assert "loss_gaussian_rgb" not in off.keys() and off["loss_diffusion"] > 0
+    with pytest.raises(ValueError, match="world_model_decay_steps"):
+        tiny_cfg(world_model_decay_steps=-1)
+
+
 def test_dynamics_off_before_start_step_and_on_after(frames):
     torch.manual_seed(0)
     _, loss = build(tiny_cfg(dynamics_start_step=3), frames)

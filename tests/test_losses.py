@@ -97,6 +97,20 @@ def test_composite_weights_schedule_and_skip():
     assert next(loss.policy.obs_encoder.parameters()).grad is not None
 
 
+def test_auxiliary_weight_decays_to_zero_and_is_then_skipped():
+    _, loss, td = _setup()
+    aux = ReadsCondition()
+    wrapped = AuxiliaryLoss(aux, weight=1.0, start_step=0, ramp_steps=2, decay_start=10, decay_steps=3)
+    weights = [wrapped.weight_at(s) for s in (0, 1, 9, 10, 11, 12, 13, 50)]
+    assert weights == [0.5, 1.0, 1.0, 0.75, 0.5, 0.25, 0.0, 0.0]
+    comp = CompositeLoss(loss, [wrapped])
+    comp.set_step(13)
+    out = comp(td.clone(False))
+    assert aux.calls == 0 and "loss_aux" not in out.keys()
+    with pytest.raises(ValueError, match="after the ramp"):
+        AuxiliaryLoss(aux, weight=1.0, start_step=5, ramp_steps=10, decay_start=8)
+
+
 def test_composite_rejects_duplicate_keys_and_unwrapped():
     _, loss, td = _setup()
     comp = CompositeLoss(loss, [AuxiliaryLoss(ReadsCondition("loss_diffusion"), 1.0)])

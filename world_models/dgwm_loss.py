@@ -90,6 +90,9 @@ class DynamicGaussianWorldModelLoss(LossModule):
         mask_to_workspace: only supervise pixels whose back-projection falls in ``global_encoder``'s box
             (or ``workspace_box``).
         auto_step: in training mode each forward advances the step counter by one (``set_step`` overrides it).
+        train_local_encoder: False keeps the world model's gradient out of ``local_encoder`` (the policy's point
+            encoder then learns from the policy's loss only; the voxel encoder and the world model's own heads still
+            learn from rendering): an ablation that asks through which encoder the world model helps or hurts.
     """
 
     @dataclass
@@ -126,6 +129,7 @@ class DynamicGaussianWorldModelLoss(LossModule):
         mask_to_workspace: bool = True,
         workspace_box: tuple | None = None,
         auto_step: bool = True,
+        train_local_encoder: bool = True,
     ):
         super().__init__()
         if regressor.local_dim and local_encoder is None:
@@ -142,6 +146,7 @@ class DynamicGaussianWorldModelLoss(LossModule):
         self.render_subbatch, self.render_size = render_subbatch, render_size
         self.background = background
         self.mask_to_workspace, self.auto_step = mask_to_workspace, auto_step
+        self.train_local_encoder = bool(train_local_encoder)
         if workspace_box is None and global_encoder is not None and hasattr(global_encoder, "box_min"):
             workspace_box = (global_encoder.box_min.tolist(), global_encoder.box_max.tolist())
         self.workspace_box = workspace_box
@@ -182,8 +187,9 @@ class DynamicGaussianWorldModelLoss(LossModule):
         rgb = cloud[..., 3:6].float() if cloud.shape[-1] >= 6 else None
         local = global_ = None
         if self.regressor.local_dim:
-            local = (self.local_encoder.forward_points(cloud)[0] if hasattr(self.local_encoder, "forward_points")
-                     else self.local_encoder(cloud))
+            with torch.set_grad_enabled(torch.is_grad_enabled() and self.train_local_encoder):
+                local = (self.local_encoder.forward_points(cloud)[0] if hasattr(self.local_encoder, "forward_points")
+                         else self.local_encoder(cloud))
         if self.regressor.global_dim:
             global_ = self.global_encoder.sample(self.global_encoder(cloud)[0], xyz)
         return xyz, rgb, local, global_

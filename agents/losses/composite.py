@@ -4,7 +4,9 @@
 each call runs ``main`` first (it writes the encoder outputs into the batch), then every auxiliary whose
 scheduled weight is non-zero on the *same* batch td, multiplying each of its ``loss_*`` entries by that weight.
 Auxiliaries before ``start_step`` are skipped entirely (no compute). The trainer calls ``set_step(i)`` each step.
-The schedule: weight 0 before ``start_step``, then a linear ramp over ``ramp_steps`` to ``weight``.
+The schedule: weight 0 before ``start_step``, then a linear ramp over ``ramp_steps`` to ``weight``; with
+``decay_start`` a linear decay from there over ``decay_steps`` back to 0 (an auxiliary that shapes the encoders
+early and then leaves the policy's loss alone; once at 0 it costs nothing).
 """
 
 from __future__ import annotations
@@ -19,20 +21,29 @@ from torchrl.objectives import LossModule
 class AuxiliaryLoss(nn.Module):
     """A loss module with a scheduled weight. ``loss_module(td)`` must return a td of ``loss_*`` entries."""
 
-    def __init__(self, loss_module: nn.Module, weight: float, start_step: int = 0, ramp_steps: int = 0):
+    def __init__(self, loss_module: nn.Module, weight: float, start_step: int = 0, ramp_steps: int = 0,
+                 decay_start: int | None = None, decay_steps: int = 0):
         super().__init__()
-        if weight < 0 or start_step < 0 or ramp_steps < 0:
-            raise ValueError(
-                f"weight, start_step and ramp_steps must be >= 0; got {weight}, {start_step}, {ramp_steps}"
-            )
+        if weight < 0 or start_step < 0 or ramp_steps < 0 or decay_steps < 0:
+            raise ValueError(f"weight, start_step, ramp_steps and decay_steps must be >= 0; got {weight}, "
+                             f"{start_step}, {ramp_steps}, {decay_steps}")
+        if decay_start is not None and decay_start < start_step + ramp_steps:
+            raise ValueError(f"decay_start ({decay_start}) must come after the ramp ends "
+                             f"(start_step + ramp_steps = {start_step + ramp_steps})")
         self.loss_module = loss_module
         self.weight = float(weight)
         self.start_step = int(start_step)
         self.ramp_steps = int(ramp_steps)
+        self.decay_start = None if decay_start is None else int(decay_start)
+        self.decay_steps = int(decay_steps)
 
     def weight_at(self, step: int) -> float:
         if step < self.start_step:
             return 0.0
+        if self.decay_start is not None and step >= self.decay_start:
+            if step >= self.decay_start + self.decay_steps:
+                return 0.0
+            return self.weight * (1.0 - (step - self.decay_start + 1) / (self.decay_steps + 1))
         if self.ramp_steps == 0:
             return self.weight
         return self.weight * min(1.0, (step - self.start_step + 1) / self.ramp_steps)
