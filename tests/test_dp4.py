@@ -150,7 +150,7 @@ def test_world_model_weight_decays_and_then_the_world_model_is_skipped(frames):
     assert half["weight_gaussian_rgb"] == 0.5 and half["loss_gaussian_rgb"] > 0
     loss.set_step(5)
     off = loss(batch.clone())
-    assert "loss_gaussian_rgb" not in off.keys() and off["loss_diffusion"] > 0
+    assert "loss_gaussian_rgb" not in off.keys() and off["loss_diffusion"] > 0  # noqa: SIM118 (TensorDict)
     with pytest.raises(ValueError, match="world_model_decay_steps"):
         tiny_cfg(world_model_decay_steps=-1)
 
