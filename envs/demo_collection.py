@@ -363,7 +363,8 @@ def _collect_into(
         policy = _EpisodeSeedRecorder(expert)
         obs_keys = _obs_keys(env)
         extra_keys = [k for k in expert.out_keys if k != "action"]
-        collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=-1)
+        collector = Collector(env, policy, frames_per_batch=max_steps, total_frames=-1,
+                              auto_register_policy_transforms=False)  # experts read no is_init: no InitTracker
         try:
             num_rows, kept, tried = _keep_successes(tmp, task, config, _iter_episodes(collector), max_steps, obs_keys,
                                                   extra_keys, max_attempts, progress)
