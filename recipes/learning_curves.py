@@ -98,12 +98,25 @@ def main(argv: list[str] | None = None) -> list[dict]:
     ap.add_argument("--out", default=None, help="PNG to write (none: print the table only)")
     ap.add_argument("--loss", default="train/loss_diffusion", help="metrics.jsonl key drawn in the bottom row")
     ap.add_argument("--label", nargs="+", default=["agent"], help="config keys (dotted) naming each curve")
+    ap.add_argument("--names", nargs="+", default=None,
+                    help="free-text curve names, one per run dir (instead of --label)")
     args = ap.parse_args(argv)
     dirs = [Path(d) for d in args.run_dirs]
     missing = [str(d) for d in dirs if not (d / "evals.jsonl").exists() or not (d / "config.json").exists()]
     if missing:
         raise SystemExit(f"error: no evals.jsonl / config.json in {missing} (not a run dir, or no evaluation yet)")
+    if args.names is not None and len(args.names) != len(dirs):
+        raise SystemExit(f"error: --names gives {len(args.names)} names for {len(dirs)} run dirs")
     runs = [read_run(d, args.loss, args.label) for d in dirs]
+    if args.names is not None:
+        for run, name in zip(runs, args.names):
+            run["label"] = name
+    else:
+        configs = [json.loads((d / "config.json").read_text()) for d in dirs]
+        unknown = [k for k in args.label if all(_dotted(c, k) is None for c in configs)]
+        if unknown:
+            raise SystemExit(f"error: --label {unknown} is in no run's config.json (dotted config keys, e.g. agent, "
+                             "model.world_model; free-text names go to --names)")
     print(table(runs))
     if args.out:
         print(f"[rl4d] curves: {plot(runs, Path(args.out), args.loss)}")

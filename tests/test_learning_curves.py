@@ -45,3 +45,14 @@ def test_curves_table_and_png(tmp_path, capsys):
 def test_a_dir_without_evaluations_is_one_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no evals.jsonl"):
         curves.main([str(tmp_path)])
+
+
+def test_names_and_unknown_label_keys(tmp_path, capsys):
+    a, b = _run_dir(tmp_path, "dp3", [0.2, 0.5]), _run_dir(tmp_path, "dp4", [0.3, 0.4])
+    runs = curves.main([str(a), str(b), "--names", "DP3 long", "DP4 long"])
+    assert [r["label"] for r in runs] == ["DP3 long", "DP4 long"]
+    assert "| DP3 long |" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="2 names for 1 run dirs"):
+        curves.main([str(a), "--names", "x", "y"])
+    with pytest.raises(SystemExit, match="in no run's config.json"):
+        curves.main([str(a), "--label", "DP3 long"])
