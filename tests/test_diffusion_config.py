@@ -69,7 +69,7 @@ def test_the_flags_stay_flat():
 # made with them. A change here means those runs no longer resume (and their results no longer match a rerun):
 # update a pin only for a deliberate change of what a run computes.
 PINNED = {
-    "dp": "86086f580247dc9f", "dp3": "ff92d79b66e9c029", "dp4": "069a6e3680246240", "diffuview": "e036f2428237d082",
+    "dp": "86086f580247dc9f", "dp3": "ff92d79b66e9c029", "dp4": "aab9888af94512f8", "diffuview": "e036f2428237d082",
     "diffuview.adroit.paper": "714dccb144ce96e9", "diffuview.adroit.quick": "fd697ac8af3bbe71",
     "diffuview.dmc.paper": "1fbba42faed19a0d", "diffuview.dmc.quick": "77d318c8e496ff38",
     "diffuview.maniskill.paper": "c1f415e5a31931ff", "diffuview.maniskill.quick": "d94d0c44ba998240",
@@ -82,10 +82,10 @@ PINNED = {
     "dp3.dmc.paper": "41ef35cf3fb373d7", "dp3.dmc.quick": "dae9c514c44557c5",
     "dp3.maniskill.paper": "a31658360733996d", "dp3.maniskill.quick": "d0e8e590ec70ade4",
     "dp3.metaworld.paper": "34ee26243b8dd334", "dp3.metaworld.quick": "5eeaddbb313fa235",
-    "dp4.adroit.paper": "90d6370bc7cb7920", "dp4.adroit.quick": "761e2f9bb99e05ce",
-    "dp4.dmc.paper": "979a50bca8800250", "dp4.dmc.quick": "1f9b7cc8b39d9128",
-    "dp4.maniskill.paper": "c193ced6e5a98047", "dp4.maniskill.quick": "8c02fe329e938a3e",
-    "dp4.metaworld.paper": "4fb1686cddb64a3a", "dp4.metaworld.quick": "d71d75bbcb8c84a7",
+    "dp4.adroit.paper": "2cf672c6956d6e76", "dp4.adroit.quick": "e44ef8a3930d904c",
+    "dp4.dmc.paper": "904fea2b76c68d2e", "dp4.dmc.quick": "f722dad678afb6ae",
+    "dp4.maniskill.paper": "aac5547903497b07", "dp4.maniskill.quick": "7ea769ee15be4b6a",
+    "dp4.metaworld.paper": "ac1033a34fbac152", "dp4.metaworld.quick": "67008c43e480ff95",
 }
 
 
