@@ -40,7 +40,7 @@ def read_run(run_dir: Path, loss_key: str, label_keys: list[str]) -> dict:
     loss_steps, losses = read_metric_curves(run_dir, prefix=loss_key).get(loss_key, ([], []))
     label = " ".join(str(_dotted(cfg, k)) for k in label_keys)
     return {"run_dir": str(run_dir), "task": cfg.get("task", "?"), "label": label, "evals": evals,
-            "loss_steps": loss_steps, "losses": losses}
+            "loss_steps": loss_steps, "losses": losses, "config": cfg}
 
 
 def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
@@ -112,8 +112,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
         for run, name in zip(runs, args.names):
             run["label"] = name
     else:
-        configs = [json.loads((d / "config.json").read_text()) for d in dirs]
-        unknown = [k for k in args.label if all(_dotted(c, k) is None for c in configs)]
+        unknown = [k for k in args.label if all(_dotted(r["config"], k) is None for r in runs)]
         if unknown:
             raise SystemExit(f"error: --label {unknown} is in no run's config.json (dotted config keys, e.g. agent, "
                              "model.world_model; free-text names go to --names)")
