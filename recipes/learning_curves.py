@@ -12,7 +12,6 @@ can be told apart. Prints the numbers it plotted as a Markdown table too.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -21,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from agents.evaluation import _dotted, _read_evals
 from agents.run_curves import read_metric_curves, running_mean
+from agents.run_variants import read_run_config
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -35,7 +35,7 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
 
 def read_run(run_dir: Path, loss_key: str, label_keys: list[str]) -> dict:
     """Evaluations, the loss curve and a label of one run dir."""
-    cfg = json.loads((run_dir / "config.json").read_text())
+    cfg = read_run_config(run_dir)
     evals = _read_evals(run_dir)
     loss_steps, losses = read_metric_curves(run_dir, prefix=loss_key).get(loss_key, ([], []))
     label = " ".join(str(_dotted(cfg, k)) for k in label_keys)
