@@ -11,12 +11,13 @@ from typing import Any
 __all__ = ["save_figure"]
 
 
-def save_figure(fig: Any, path: str | Path) -> Path:
-    """Tight-layout ``fig``, write it to ``path`` (parents created) and close it; returns the path."""
+def save_figure(fig: Any, path: str | Path, rect: tuple[float, float, float, float] | None = None) -> Path:
+    """Tight-layout ``fig`` (inside ``rect``, figure fractions (left, bottom, right, top), when given: room left
+    for a figure legend), write it to ``path`` (parents created) and close it; returns the path."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
-    fig.tight_layout()
+    fig.tight_layout(rect=rect)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)

@@ -54,7 +54,8 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
     tasks = sorted({r["task"] for r in runs})
     labels = sorted({r["label"] for r in runs})
     colour = {lab: f"C{i}" for i, lab in enumerate(labels)}
-    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6), dpi=120, squeeze=False,
+    legend_height = 0.0 if len(labels) <= 3 else 0.16 * len(labels) + 0.1  # inches under the plots
+    fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6 + legend_height), dpi=120, squeeze=False,
                              sharex="col", gridspec_kw={"height_ratios": [2, 1]})
     for j, task in enumerate(tasks):
         top, bottom = axes[0, j], axes[1, j]
@@ -64,21 +65,26 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
             any_ = [100 * e.get("success_rate_any", float("nan")) for e in r["evals"]]
             bands = [wilson(round(e["success_rate"] * e["episodes"]), e["episodes"]) for e in r["evals"]]
             c = colour[r["label"]]
-            top.plot(steps, final, "-o", color=c, ms=3, label=f"{r['label']} final")
-            top.plot(steps, any_, "--", color=c, alpha=0.6, label=f"{r['label']} any step")
+            top.plot(steps, final, "-o", color=c, ms=3, label=r["label"])
+            top.plot(steps, any_, "--", color=c, alpha=0.6)
             top.fill_between(steps, [100 * b[0] for b in bands], [100 * b[1] for b in bands], color=c, alpha=0.12)
             if r["losses"]:
                 bottom.plot(r["loss_steps"], running_mean(r["losses"]), color=c, lw=1)
         top.set_title(task)
         top.set_ylim(-2, 102)
-        top.set_ylabel("success (%)")
+        top.set_ylabel("success (%): solid final step, dashed any step", fontsize=8)
         top.grid(alpha=0.3)
         bottom.set_yscale("log")
         bottom.set_ylabel(loss_key.split("/")[-1])
         bottom.set_xlabel("training step")
         bottom.grid(alpha=0.3)
-    axes[0, 0].legend(frameon=False, fontsize=7)
-    return save_figure(fig, path)
+    if len(labels) <= 3:
+        axes[0, 0].legend(frameon=False, fontsize=7)
+        return save_figure(fig, path)
+    # Many runs: the legend goes under the plots, where it hides no curve.
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=1, frameon=False, fontsize=7)
+    return save_figure(fig, path, rect=(0, legend_height / fig.get_figheight(), 1, 1))
 
 
 def table(runs: list[dict]) -> str:
