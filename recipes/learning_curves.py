@@ -78,12 +78,15 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
         bottom.set_ylabel(loss_key.split("/")[-1])
         bottom.set_xlabel("training step")
         bottom.grid(alpha=0.3)
+    handles = {}  # one entry per run label, whichever task column drew it
+    for ax in axes[0]:
+        for handle, name in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(name, handle)
     if len(labels) <= 3:
-        axes[0, 0].legend(frameon=False, fontsize=7)
+        axes[0, 0].legend(list(handles.values()), list(handles), frameon=False, fontsize=7)
         return save_figure(fig, path)
     # Many runs: the legend goes under the plots, where it hides no curve.
-    handles, names = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="lower center", ncol=1, frameon=False, fontsize=7)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=1, frameon=False, fontsize=7)
     return save_figure(fig, path, rect=(0, legend_height / fig.get_figheight(), 1, 1))
 
 
