@@ -54,7 +54,8 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
     tasks = sorted({r["task"] for r in runs})
     labels = sorted({r["label"] for r in runs})
     colour = {lab: f"C{i}" for i, lab in enumerate(labels)}
-    legend_height = 0.0 if len(labels) <= 3 else 0.16 * len(labels) + 0.1  # inches under the plots
+    legend_below = len(labels) > 3  # many runs: the legend goes under the plots, where it hides no curve
+    legend_height = 0.16 * len(labels) + 0.1 if legend_below else 0.0  # inches
     fig, axes = plt.subplots(2, len(tasks), figsize=(4.2 * len(tasks), 5.6 + legend_height), dpi=120, squeeze=False,
                              sharex="col", gridspec_kw={"height_ratios": [2, 1]})
     for j, task in enumerate(tasks):
@@ -82,10 +83,9 @@ def plot(runs: list[dict], path: Path, loss_key: str) -> Path:
     for ax in axes[0]:
         for handle, name in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(name, handle)
-    if len(labels) <= 3:
+    if not legend_below:
         axes[0, 0].legend(list(handles.values()), list(handles), frameon=False, fontsize=7)
         return save_figure(fig, path)
-    # Many runs: the legend goes under the plots, where it hides no curve.
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=1, frameon=False, fontsize=7)
     return save_figure(fig, path, rect=(0, legend_height / fig.get_figheight(), 1, 1))
 
