@@ -130,8 +130,8 @@ class SACExpertConfig:
 #: The config each registered learned expert is trained with (``python recipes/train_state_expert.py --task T``
 #: uses it as its defaults): ``make_expert`` opens exactly that cache folder.
 EXPERT_CONFIGS: dict[str, SACExpertConfig] = {
-    # 27.8k env steps (139 episodes): 100 % of 50 fresh episodes, 21 min of one core (session 14; the 100k steps
-    # first registered here were never needed: 10 of 10 periodic-evaluation catches at 20k already).
+    # 27.8k env steps (139 episodes): 100 % of 50 fresh episodes, 21 min beside two trainings (session 14; the 100k
+    # steps first registered here were never needed: 10 of 10 periodic-evaluation catches at 20k already).
     "dmc/ball_in_cup-catch": SACExpertConfig(env_steps=27_800),
     "dmc/finger-turn_easy": SACExpertConfig(env_steps=300_000),
 }
