@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from envs.maniskill_tasks import GOAL_ACTORS
 from envs.tasks import TaskSpec, TaskUnavailableError
 
 SIM_BACKENDS = ("physx_cpu", "physx_cuda")
@@ -156,8 +157,13 @@ class ManiSkillSim:
         return bool(flag.reshape(-1)[0]) if flag is not None else False
 
     def agent_pos(self) -> np.ndarray:
-        """Robot joint positions, float32 ``[S]`` (see ``TaskSpec.agent_pos_doc``)."""
-        return self.gym_env.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float32)
+        """Robot joint positions, then the goal's world position where the cloud cannot show it
+        (``GOAL_ACTORS``), float32 ``[S]`` (see ``TaskSpec.agent_pos_doc``)."""
+        qpos = self.gym_env.agent.robot.get_qpos()[0]
+        goal = GOAL_ACTORS.get(self.task.env_id)
+        if goal is not None:
+            qpos = torch.cat([qpos, getattr(self.gym_env, goal).pose.p[0].to(qpos)])
+        return qpos.cpu().numpy().astype(np.float32)
 
     def close(self) -> None:
         self._wrapped.close()

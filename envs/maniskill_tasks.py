@@ -8,8 +8,15 @@ solutions emit, so demonstrations need no conversion: the action is the 7 arm jo
 World frame: ManiSkill's ``TableSceneBuilder`` puts the table top at z = 0 and the robot base at x = -0.615; the
 objects start within ~0.25 m of the origin. The default box x, y in [-0.35, 0.35], z in [0.005, 0.45] keeps the
 gripper, the objects and PickCube's goal sphere (z <= 0.32) and drops the table, the floor and the robot's base and
-upper arm. Flat goal discs (PullCube, PushT, RollBall, PokeCube) lie ~1 mm above the table: they stay out of the
-cropped cloud's geometry (at the renderer's 1 mm depth resolution they cannot be told from the table top).
+upper arm. Flat goal discs (PushCube, PullCube, PushT, RollBall, PokeCube) lie ~1 mm above the table: they stay out of
+the cropped cloud's geometry (at the renderer's 1 mm depth resolution they cannot be told from the table top).
+
+Goals in the observations: the flat goal discs are not in the cloud's geometry, so a point-cloud policy cannot know
+where to push the object. PickCube's goal sphere (2.5 cm) is one of ManiSkill's ``_hidden_objects`` (its own sensor
+cameras hide it); rl4d renders the cameras itself and shows it, but from the default camera it is occluded in 2 of
+20 first frames and covers 0-22 of the 512 cloud points (median 10; validation seeds 200000-200019, 84x84). Those
+tasks append the goal's world position to ``agent_pos`` (``GOAL_ACTORS``), as ManiSkill's own visual baselines do
+with its ``goal_pos`` "extra" observation (PushT's goal is fixed and needs none).
 
 Episode lengths are rl4d's, not ManiSkill's (its 50-step limits are for delta-pose RL controllers): the motion
 planners' solutions take 50-110 steps (PickCube, PushCube, StackCube), up to 198 (PegInsertionSide) and 232
@@ -26,16 +33,29 @@ if TYPE_CHECKING:  # envs.tasks imports this module; TaskSpec is imported where 
 SUITE = "maniskill"
 DEFAULT_CAMERA = "base_camera"
 _BOX = ((-0.35, -0.35, 0.005), (0.35, 0.35, 0.45))
-_QPOS = "9: the 7 arm joint positions (rad) + the 2 finger joint positions (m) of the Panda (robot qpos)"
-_STICK_QPOS = "7: the 7 arm joint positions (rad) of the Panda with a stick (robot qpos)"
+_QPOS = "the 7 arm joint positions (rad) + the 2 finger joint positions (m) of the Panda (robot qpos)"
+_STICK_QPOS = "the 7 arm joint positions (rad) of the Panda with a stick (robot qpos)"
+_GOAL = " + the goal's world position (3, m; a flat disc not in the cloud, or PickCube's small sphere)"
+
+#: ManiSkill env id -> the env attribute (an actor) whose world position ends ``agent_pos`` (see the module docstring).
+GOAL_ACTORS = {
+    "PickCube-v1": "goal_site",
+    "PushCube-v1": "goal_region",
+    "PullCube-v1": "goal_region",
+    "PokeCube-v1": "goal_region",
+    "RollBall-v1": "goal_region",
+}
 
 
 def _task(env_id: str, instruction: str, steps: int, box=_BOX, stick: bool = False) -> TaskSpec:
     from envs.tasks import TaskSpec
 
+    goal = env_id in GOAL_ACTORS
+    state_dim = (7 if stick else 9) + (3 if goal else 0)
+    state_doc = f"{state_dim}: " + (_STICK_QPOS if stick else _QPOS) + (_GOAL if goal else "")
     return TaskSpec(
         f"{SUITE}/{env_id}", SUITE, env_id, DEFAULT_CAMERA, box[0], box[1], instruction, steps,
-        7 if stick else 8, 7 if stick else 9, _STICK_QPOS if stick else _QPOS,
+        7 if stick else 8, state_dim, state_doc,
     )
 
 

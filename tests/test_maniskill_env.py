@@ -100,6 +100,33 @@ def test_points_lie_on_the_cube_and_the_table(env):
         assert z.item() > 0 and 0 <= uv[0, 0] < HW[1] and 0 <= uv[0, 1] < HW[0]
 
 
+def test_pickcubes_hidden_goal_is_seen_and_goals_end_agent_pos(env):
+    """ManiSkill hides PickCube's goal sphere (2.5 cm) from its own sensor cameras; rl4d's cameras show it (the
+    nearest depth point of the orbited view lies on the sphere's surface), but it is small in the cloud, so its
+    position ends ``agent_pos``; so does PushCube's flat disc (cut out of the cloud). Both move with the seed."""
+    env.set_next_episode_seed(3)
+    td = env.reset()
+    goal = get_sim(env).gym_env.goal_site.pose.p[0].double().numpy()
+    assert goal[2] > 0.1  # in the air, away from the table and the resting cube
+    for view in range(2):
+        nearest = np.linalg.norm(_world(td, view).reshape(-1, 3).numpy() - goal, axis=1).min()
+        assert nearest < 0.027 or view == 0, f"view {view} does not see the goal sphere ({nearest:.3f} m)"
+    np.testing.assert_allclose(td["agent_pos"][-3:].double().numpy(), goal, atol=1e-6)
+    assert get_task(TASK).agent_pos_dim == 12 and get_task("maniskill/StackCube-v1").agent_pos_dim == 9
+    push = make_env("maniskill/PushCube-v1", image_size=HW, num_points=N, observations=("agent_pos",), seed=0)
+    try:
+        goals = []
+        for seed in (3, 4):
+            push.set_next_episode_seed(seed)
+            state = push.reset()["agent_pos"]
+            assert state.shape == (12,)
+            goals.append(get_sim(push).gym_env.goal_region.pose.p[0].double().numpy())
+            np.testing.assert_allclose(state[-3:].double().numpy(), goals[-1], atol=1e-6)
+        assert np.linalg.norm(goals[0] - goals[1]) > 1e-3
+    finally:
+        push.close()
+
+
 def test_point_cloud_equals_the_transform_chain(env):
     """The in-step cloud is the public DepthToPointCloud -> Crop -> FPS chain on the same frames, bit for bit."""
     from envs.transforms import CropPointCloud, DepthToPointCloud, FarthestPointSample

@@ -77,7 +77,7 @@ def test_maniskill_multiview_data(tmp_path):
     assert td["rgb"].dtype == torch.uint8 and tuple(td["rgb"].shape) == (s, v, h, w, 3)
     assert td["depth"].dtype == torch.float32 and tuple(td["depth"].shape) == (s, v, h, w)
     assert tuple(td["intrinsics"].shape) == (s, v, 3, 3) and tuple(td["extrinsics"].shape) == (s, v, 4, 4)
-    assert td["agent_pos"].shape == (s, v, 9) and td["episode"].dtype == torch.int64
+    assert td["agent_pos"].shape == (s, v, get_task(TASK).agent_pos_dim) and td["episode"].dtype == torch.int64
     assert (td["depth"] > 0).float().mean() > 0.75 and td["rgb"].float().std() > 10  # the scene fills the views
     assert torch.equal(td["agent_pos"][:, 0], demos.episode(0)["agent_pos"][[7, 17]].as_subclass(torch.Tensor))
     ranges = default_camera_ranges(TASK)

@@ -29,7 +29,9 @@ import numpy as np
 from envs.experts.base import Controller, register_expert
 
 #: Bumped whenever expert behaviour changes; part of the demo cache key (``envs/demos.py``).
-EXPERT_VERSION = "maniskill-motionplanning-2"
+EXPERT_VERSION = "maniskill-motionplanning-3"
+# -3: agent_pos ends with the goal position on the tasks whose goal the cloud barely or never shows
+# (envs/maniskill_tasks.py: GOAL_ACTORS).
 # -2: a single-process collection's first episode no longer starts one planned step ahead (the Collector's probe call
 # of the stateful expert before the rollout, fixed by ExpertPolicy.spec).
 #: rl4d task -> the name of its ``solve`` function in ``mani_skill.examples.motionplanning.panda.solutions``.
