@@ -1,7 +1,5 @@
 """The packed Gaussian splatting renderer: gradients, analytic footprints, depth, dense-reference agreement, batching."""
 
-import math
-
 import pytest
 import torch
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from tensordict.nn import TensorDictModule
 
-import agents.rollout_video as rollout_video
+from agents import rollout_video
 from agents.evaluation import Evaluator, _consecutive_seeds_env
 from agents.rollout_video import FAILURE_RGB, SUCCESS_RGB, tile_episodes, write_video
 from agents.training import EvalConfig

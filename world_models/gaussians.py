@@ -96,7 +96,7 @@ class Gaussians:
         self.quats = normalize_quaternion(self.quats)
 
     @classmethod
-    def from_log_scales(cls, means, quats, log_scales, opacities, colors) -> "Gaussians":
+    def from_log_scales(cls, means, quats, log_scales, opacities, colors) -> Gaussians:
         """Build from log standard deviations (what an unconstrained network head predicts)."""
         return cls(means, quats, log_scales.exp(), opacities, colors)
 
@@ -120,16 +120,16 @@ class Gaussians:
         """``[B, G, 3, 3]`` world covariances ``R S S^T R^T``."""
         return covariance_from_scale_rotation(self.scales, self.quats)
 
-    def _map(self, fn) -> "Gaussians":
+    def _map(self, fn) -> Gaussians:
         return Gaussians(*(fn(getattr(self, name)) for name in _FIELDS))
 
-    def to(self, *args, **kwargs) -> "Gaussians":
+    def to(self, *args, **kwargs) -> Gaussians:
         return self._map(lambda t: t.to(*args, **kwargs))
 
-    def detach(self) -> "Gaussians":
+    def detach(self) -> Gaussians:
         return self._map(torch.Tensor.detach)
 
-    def index_batch(self, index) -> "Gaussians":
+    def index_batch(self, index) -> Gaussians:
         """Select scenes along the batch dimension (``index`` is an int tensor, slice or bool mask)."""
         out = self._map(lambda t: t[index])
         if out.means.dim() != 3:
@@ -141,7 +141,7 @@ class Gaussians:
         return TensorDict({name: getattr(self, name) for name in _FIELDS}, batch_size=self.means.shape[:2])
 
     @classmethod
-    def from_tensordict(cls, td) -> "Gaussians":
+    def from_tensordict(cls, td) -> Gaussians:
         missing = [name for name in _FIELDS if name not in td.keys()]
         if missing:
             raise KeyError(f"TensorDict lacks Gaussian fields {missing}; it has {list(td.keys())}")

@@ -213,5 +213,5 @@ class NullLogger:
     def __enter__(self) -> NullLogger:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         pass

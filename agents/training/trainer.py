@@ -46,13 +46,13 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents.training import distributed
 from agents.training.checkpoint import (
     CheckpointManager,
     capture_rng_state,
     read_checkpoint_meta,
     restore_rng_state,
 )
-from agents.training import distributed
 from agents.training.config import TrainConfig, save_config
 from agents.training.ema import EMA
 from agents.training.interrupt import StepBoundaryInterrupt, TrainingInterrupted, resume_command

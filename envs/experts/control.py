@@ -15,12 +15,12 @@ Pieces:
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import mujoco
 import numpy as np
 
-__all__ = ["ServoActions", "DlsIk", "site_pose", "body_pose", "rot_x", "rot_y", "rot_z", "name_ids"]
+__all__ = ["DlsIk", "ServoActions", "body_pose", "name_ids", "rot_x", "rot_y", "rot_z", "site_pose"]
 
 
 def name_ids(model: mujoco.MjModel, obj: mujoco.mjtObj, names: Sequence[str]) -> np.ndarray:
