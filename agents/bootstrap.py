@@ -7,7 +7,9 @@ replacement, the *same* draw for both agents, because every agent is scored on t
 same initial states). The interval is the percentile interval of ``mean(A) - mean(B)`` over the draws.
 
 Per-episode outcomes come from each run's final evaluation record ``eval/eval_step_<step>.json`` (written by
-:class:`agents.evaluation.Evaluator`), so nothing is re-run.
+:class:`agents.evaluation.Evaluator`), so nothing is re-run, or from a re-evaluation of the runs' checkpoints by
+``recipes/viewshift_eval.py`` (``viewshift_episodes``: e.g. runs that were evaluated on validation episodes during
+training, scored afterwards on the reported ones).
 """
 from __future__ import annotations
 
@@ -51,6 +53,26 @@ def final_episodes(run_dir: str | Path, key: str = "success") -> RunEpisodes:
     return RunEpisodes(run_dir=str(rd), agent=str(cfg.get("agent")), task=str(cfg.get("task")),
                        seed=_dotted(cfg, "train.seed"), step=step,
                        outcomes={int(e["seed"]): float(e[key]) for e in episodes})
+
+
+def viewshift_episodes(out_dir: str | Path, angle: float = 0.0, key: str = "success") -> list[RunEpisodes]:
+    """Per-episode ``key`` of every run in a ``recipes/viewshift_eval.py`` output dir at camera shift ``angle``
+    (``step`` is -1: the re-evaluated checkpoint is each run's newest)."""
+    out = Path(out_dir)
+    summary = out / "viewshift.json"
+    if not summary.exists():
+        raise FileNotFoundError(f"{summary} does not exist (not a viewshift_eval.py output dir?)")
+    runs = []
+    for run in json.loads(summary.read_text())["runs"]:
+        files = sorted((out / run["label"] / f"shift_{angle:g}").glob("eval_*.json"))
+        if not files:
+            raise FileNotFoundError(f"{out / run['label']} has no evaluation at shift {angle:g} deg")
+        episodes = json.loads(files[-1].read_text()).get("per_episode") or []
+        if not episodes or key not in episodes[0]:
+            raise KeyError(f"{files[-1]} has no per-episode {key!r}")
+        runs.append(RunEpisodes(run_dir=run["run_dir"], agent=run["agent"], task=run["task"], seed=run["seed"],
+                                step=-1, outcomes={int(e["seed"]): float(e[key]) for e in episodes}))
+    return runs
 
 
 def _outcome_matrix(runs: Sequence[RunEpisodes], episode_seeds: Sequence[int]) -> np.ndarray:

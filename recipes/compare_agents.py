@@ -2,6 +2,7 @@
 
     python recipes/compare_agents.py runs/dp4/adroit_*/seed* runs/dp3/adroit_*/seed* --a dp4 --b dp3
     python recipes/compare_agents.py runs/dp*/adroit_hammer/seed* --a dp4 --b dp3 --key success_any --out_dir runs/tables/x
+    python recipes/compare_agents.py --viewshift runs/door6000_reported --a dp4 --b dp3    # re-evaluated checkpoints
 
 Reads each run's final evaluation (per-episode outcomes, ``agents.bootstrap``), groups runs by task, and prints one
 row per task plus the mean over tasks: both agents' success, the difference in points, its bootstrap interval
@@ -17,12 +18,16 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from agents.bootstrap import compare_agents, comparison_table, final_episodes
+from agents.bootstrap import compare_agents, comparison_table, final_episodes, viewshift_episodes
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("run_dirs", nargs="+", help="run dirs of both agents (each with config.json and eval/)")
+    ap.add_argument("run_dirs", nargs="*", help="run dirs of both agents (each with config.json and eval/)")
+    ap.add_argument("--viewshift", nargs="+", default=[], metavar="DIR",
+                    help="recipes/viewshift_eval.py output dirs: compare their re-evaluations instead of (or beside) "
+                         "the runs' own final evaluations")
+    ap.add_argument("--angle", type=float, default=0.0, help="with --viewshift: the camera shift to compare at")
     ap.add_argument("--a", required=True, help="agent name of A (config.json 'agent', e.g. dp4)")
     ap.add_argument("--b", required=True, help="agent name of B (e.g. dp3)")
     ap.add_argument("--key", default="success", choices=("success", "success_any"),
@@ -32,8 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     ap.add_argument("--out_dir", help="also write comparison.json and comparison.md here")
     args = ap.parse_args(argv)
+    if not args.run_dirs and not args.viewshift:
+        ap.error("give run dirs, or --viewshift DIR")
     try:
         runs = [final_episodes(rd, key=args.key) for rd in args.run_dirs]
+        runs += [r for d in args.viewshift for r in viewshift_episodes(d, angle=args.angle, key=args.key)]
         rows = compare_agents(runs, args.a, args.b, n_boot=args.n_boot, ci=args.ci, seed=args.seed)
     except (FileNotFoundError, KeyError, ValueError) as err:
         print(f"compare_agents: {err}", file=sys.stderr)

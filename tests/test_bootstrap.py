@@ -83,6 +83,38 @@ def test_compare_agents_rows_per_task_and_mean_and_cli(tmp_path, capsys):
     assert json.loads((out / "comparison.json").read_text())["rows"][0]["task"] == "adroit/door"
 
 
+def _write_viewshift(out: Path, runs: dict, angles=(0, 30)) -> Path:
+    """A viewshift_eval.py output dir: viewshift.json and ``<label>/shift_<angle>/eval_0001.json`` per run; at
+    angle a, run ``label`` succeeds on the episodes ``runs[label][a]``."""
+    records = []
+    for label, by_angle in runs.items():
+        agent, seed = label.split("_seed")
+        records.append({"run_dir": f"/runs/{label}", "agent": agent, "task": "adroit/door", "seed": int(seed),
+                        "label": label})
+        for angle in angles:
+            (out / label / f"shift_{angle}").mkdir(parents=True)
+            per_episode = [{"seed": 100000 + i, "success": bool(x), "success_any": bool(x)}
+                           for i, x in enumerate(by_angle[angle])]
+            (out / label / f"shift_{angle}" / "eval_0001.json").write_text(json.dumps({"per_episode": per_episode}))
+    (out / "viewshift.json").write_text(json.dumps({"angles": list(angles), "runs": records}))
+    return out
+
+
+def test_re_evaluated_checkpoints_compare_from_a_viewshift_dir(tmp_path, capsys):
+    out = _write_viewshift(tmp_path / "vs", {
+        "dp4_seed0": {0: [1, 1, 1, 0], 30: [0, 0, 0, 0]}, "dp4_seed1": {0: [1, 1, 0, 0], 30: [1, 0, 0, 0]},
+        "dp3_seed0": {0: [1, 0, 0, 0], 30: [1, 1, 0, 0]},
+    })
+    assert compare_main(["--viewshift", str(out), "--a", "dp4", "--b", "dp3", "--n_boot", "200"]) == 0
+    assert "| adroit/door | 2 | 1 | 4 | 62.5 | 25.0 | +37.5 |" in capsys.readouterr().out
+    assert compare_main(["--viewshift", str(out), "--angle", "30", "--a", "dp4", "--b", "dp3", "--n_boot", "200"]) == 0
+    assert "| adroit/door | 2 | 1 | 4 | 12.5 | 50.0 | -37.5 |" in capsys.readouterr().out
+    assert compare_main(["--viewshift", str(out), "--angle", "45", "--a", "dp4", "--b", "dp3"]) == 2
+    assert "no evaluation at shift 45 deg" in capsys.readouterr().err
+    assert compare_main(["--viewshift", str(tmp_path), "--a", "dp4", "--b", "dp3"]) == 2
+    assert "not a viewshift_eval.py output dir" in capsys.readouterr().err
+
+
 def test_runs_on_other_episodes_or_a_missing_agent_are_one_line_errors(tmp_path, capsys):
     a = _write_run(tmp_path, "dp4", "adroit/hammer", 0, [1, 1, 0])
     b = _write_run(tmp_path, "dp3", "adroit/hammer", 0, [1, 0, 0], first_episode_seed=200000)
