@@ -5,8 +5,10 @@
 
 ``presets`` is ``{suite: {name: () -> config}}``: the suite (read from ``--task`` before the flags are parsed, or
 pinned by a named recipe such as ``dp3_adroit.py``) picks the presets, ``--preset`` one of them (``quick`` by
-default), and the flags override it. A bare ``--task`` name is qualified with the suite. Nothing here imports
-torch or a simulator before the flags are parsed, so ``--help`` stays fast.
+default), and the flags override it. A bare ``--task`` name is qualified with the suite. ``task_presets``
+(``{task: {preset name: cfg -> cfg}}``) adjusts a preset for one task before the flags apply: a budget sized on one
+task's validation curves (Adroit door's quick preset trains 6000 steps, hammer's and pen's 2000). Nothing here
+imports torch or a simulator before the flags are parsed, so ``--help`` stays fast.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-__all__ = ["presets_by_suite", "run_agent_recipe", "suite_preset", "task_suite"]
+__all__ = ["presets_by_suite", "presets_for_task", "run_agent_recipe", "suite_preset", "task_suite", "train_overrides"]
 
 
 def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **fields: Any) -> Any:
@@ -59,9 +61,32 @@ def task_suite(task: str) -> str:
     return get_task(task).suite
 
 
+def train_overrides(**fields: Any) -> Callable[[Any], Any]:
+    """A task preset ``cfg -> cfg`` that replaces ``cfg.train``'s ``fields`` (e.g. ``steps=6000`` for one task)."""
+    import dataclasses
+
+    def adjust(cfg: Any) -> Any:
+        return dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, **fields))
+
+    return adjust
+
+
+def presets_for_task(presets: Mapping[str, Callable[[], Any]], task: str,
+                     task_presets: Mapping[str, Mapping[str, Callable[[Any], Any]]] | None
+                     ) -> dict[str, Callable[[], Any]]:
+    """One suite's presets with ``task``'s adjustments (``task_presets[task][name]: cfg -> cfg``) applied."""
+    adjust = dict((task_presets or {}).get(task, {}))
+    unknown = sorted(set(adjust) - set(presets))
+    if unknown:
+        raise ValueError(f"task presets {unknown} for {task} adjust presets that do not exist ({sorted(presets)})")
+    return {name: (lambda make=make, fix=adjust[name]: fix(make())) if name in adjust else make
+            for name, make in presets.items()}
+
+
 def run_agent_recipe(agent: str, presets: Mapping[str, Mapping[str, Callable[[], Any]]],
                      argv: Sequence[str] | None = None, *, suite: str | None = None, default_suite: str = "adroit",
-                     prepare: Callable[[Any], Any] | None = None) -> dict[str, Any]:
+                     prepare: Callable[[Any], Any] | None = None,
+                     task_presets: Mapping[str, Mapping[str, Callable[[Any], Any]]] | None = None) -> dict[str, Any]:
     """Parse a recipe's command line and run it (``agents.imitation.run_imitation``); returns the run's summary.
 
     Args:
@@ -71,6 +96,8 @@ def run_agent_recipe(agent: str, presets: Mapping[str, Mapping[str, Callable[[],
         suite: pin the suite (named recipes: their presets and bare-name qualification whatever ``--task`` says);
             None = the suite of ``--task``, or ``default_suite`` without one.
         prepare: ``cfg -> cfg`` run on the resolved config before the run (e.g. DiffuView's pretrained backbone).
+        task_presets: ``{task: {preset name: cfg -> cfg}}``, applied to the preset when ``--task`` (qualified with
+            the suite) names that task and the presets are its own suite's.
     """
     import sys
 
@@ -81,12 +108,16 @@ def run_agent_recipe(agent: str, presets: Mapping[str, Mapping[str, Callable[[],
 
     argv = list(sys.argv[1:] if argv is None else argv)
     spec = get_agent(agent)
+    task = _task_flag(argv)
     if suite is None:
-        task = _task_flag(argv)
         suite = default_suite if task is None else task_suite(task)
     if suite not in presets:
         raise ConfigError(f"{agent} has no presets for the {suite!r} suite; suites: {sorted(presets)}")
-    cfg = parse_config(spec.config_class, presets[suite], argv, default_preset="quick")
+    suite_presets = presets[suite]
+    qualified = None if task is None else (task if "/" in task else f"{suite}/{task}")
+    if qualified is not None and qualified.split("/", 1)[0] == suite:  # not onto another suite's pinned presets
+        suite_presets = presets_for_task(suite_presets, qualified, task_presets)
+    cfg = parse_config(spec.config_class, suite_presets, argv, default_preset="quick")
     cfg = imitation.resolve_run(cfg, suite=suite)
     if prepare is not None:
         cfg = prepare(cfg)

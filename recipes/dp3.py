@@ -11,7 +11,7 @@
 from __future__ import annotations
 
 from agents.dp3 import DP3Config, DP3RunConfig
-from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset
+from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset, train_overrides
 from agents.training import EvalConfig, TrainConfig
 
 
@@ -59,11 +59,14 @@ def table_top_paper(suite: str) -> DP3RunConfig:
 PRESETS = presets_by_suite(adroit={"quick": adroit_quick, "paper": adroit_paper},
                            table_top={"quick": table_top_quick, "paper": table_top_paper})
 """{suite: {preset: () -> DP3RunConfig}}"""
+TASK_PRESETS = {"adroit/door": {"quick": train_overrides(steps=6000, eval_every=3000)}}
+"""{task: {preset: cfg -> cfg}}: door's quick budget is 6000 steps (~20 min on one core), hammer's and pen's
+2000: door's validation curves still rise after step 2000 (docs/adroit_learning.md, sessions 12-15)."""
 
 
 def main(argv=None, suite: str | None = None) -> dict:
     """Run DP3 on ``--task`` (default adroit/hammer); ``suite`` pins the presets (the named recipes)."""
-    return run_agent_recipe("dp3", PRESETS, argv, suite=suite)
+    return run_agent_recipe("dp3", PRESETS, argv, suite=suite, task_presets=TASK_PRESETS)
 
 
 if __name__ == "__main__":

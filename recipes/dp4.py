@@ -16,7 +16,7 @@ colour bar in metres (a copy per evaluation in ``eval/world_model_step_<step>.pn
 from __future__ import annotations
 
 from agents.dp4 import DP4Config, DP4RunConfig
-from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset
+from agents.recipe_runner import presets_by_suite, run_agent_recipe, suite_preset, train_overrides
 from agents.training import EvalConfig, TrainConfig
 
 
@@ -57,11 +57,14 @@ def paper(suite: str) -> DP4RunConfig:
 PRESETS = presets_by_suite(adroit={"quick": adroit_quick, "paper": paper},
                            table_top={"quick": table_top_quick, "paper": paper})
 """{suite: {preset: () -> DP4RunConfig}}"""
+TASK_PRESETS = {"adroit/door": {"quick": train_overrides(steps=6000, eval_every=0)}}
+"""{task: {preset: cfg -> cfg}}: door's quick budget is 6000 steps (~40 min on one core), hammer's and pen's
+2000: door's validation curves still rise after step 2000 (docs/adroit_learning.md, sessions 12-15)."""
 
 
 def main(argv=None, suite: str | None = None) -> dict:
     """Run DP4 on ``--task`` (default adroit/hammer); ``suite`` pins the presets (the named recipes)."""
-    return run_agent_recipe("dp4", PRESETS, argv, suite=suite)
+    return run_agent_recipe("dp4", PRESETS, argv, suite=suite, task_presets=TASK_PRESETS)
 
 
 if __name__ == "__main__":

@@ -106,6 +106,21 @@ def test_generic_recipe_takes_the_suite_presets_of_its_task(monkeypatch):
     assert dp.task == "adroit/hammer" and dp.data.stop_after_success and dp.train.steps == 600
 
 
+def test_door_gets_its_own_quick_budget_and_flags_still_win(monkeypatch):
+    from agents.recipe_runner import presets_for_task
+
+    dp4 = _resolved("dp4_adroit", ["--task", "door"], monkeypatch)
+    assert (dp4.task, dp4.train.steps, dp4.train.eval_every) == ("adroit/door", 6000, 0)
+    dp3 = _resolved("dp3", ["--task", "adroit/door"], monkeypatch)
+    assert (dp3.train.steps, dp3.train.eval_every) == (6000, 3000)
+    assert _resolved("dp4_adroit", ["--task", "door", "--train.steps", "500"], monkeypatch).train.steps == 500
+    assert _resolved("dp3_adroit", ["--task", "hammer"], monkeypatch).train.steps == 2000
+    assert _resolved("dp4_adroit", ["--task", "door", "--preset", "paper"], monkeypatch).train.steps == 100_000
+    assert _resolved("dp3_metaworld", ["--task", "adroit/door"], monkeypatch).train.steps == 1500  # pinned presets
+    with pytest.raises(ValueError, match="presets that do not exist"):
+        presets_for_task({"quick": dict}, "adroit/door", {"adroit/door": {"fast": lambda cfg: cfg}})
+
+
 def test_every_generic_recipe_has_presets_for_every_suite(monkeypatch):
     import importlib
 
