@@ -47,12 +47,16 @@ def final_episodes(run_dir: str | Path, key: str = "success") -> RunEpisodes:
     path = rd / "eval" / f"eval_step_{step:08d}.json"
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: the final evaluation's per-episode record is needed")
+    return RunEpisodes(run_dir=str(rd), agent=str(cfg.get("agent")), task=str(cfg.get("task")),
+                       seed=_dotted(cfg, "train.seed"), step=step, outcomes=_episode_outcomes(path, key))
+
+
+def _episode_outcomes(path: Path, key: str) -> dict[int, float]:
+    """``{episode seed: per-episode key}`` of an Evaluator record (``eval_*.json`` with ``per_episode`` rows)."""
     episodes = json.loads(path.read_text()).get("per_episode") or []
     if not episodes or key not in episodes[0]:
         raise KeyError(f"{path} has no per-episode {key!r}; keys: {sorted(episodes[0]) if episodes else []}")
-    return RunEpisodes(run_dir=str(rd), agent=str(cfg.get("agent")), task=str(cfg.get("task")),
-                       seed=_dotted(cfg, "train.seed"), step=step,
-                       outcomes={int(e["seed"]): float(e[key]) for e in episodes})
+    return {int(e["seed"]): float(e[key]) for e in episodes}
 
 
 def viewshift_episodes(out_dir: str | Path, angle: float = 0.0, key: str = "success") -> list[RunEpisodes]:
@@ -67,11 +71,8 @@ def viewshift_episodes(out_dir: str | Path, angle: float = 0.0, key: str = "succ
         files = sorted((out / run["label"] / f"shift_{angle:g}").glob("eval_*.json"))
         if not files:
             raise FileNotFoundError(f"{out / run['label']} has no evaluation at shift {angle:g} deg")
-        episodes = json.loads(files[-1].read_text()).get("per_episode") or []
-        if not episodes or key not in episodes[0]:
-            raise KeyError(f"{files[-1]} has no per-episode {key!r}")
         runs.append(RunEpisodes(run_dir=run["run_dir"], agent=run["agent"], task=run["task"], seed=run["seed"],
-                                step=-1, outcomes={int(e["seed"]): float(e[key]) for e in episodes}))
+                                step=-1, outcomes=_episode_outcomes(files[-1], key)))
     return runs
 
 

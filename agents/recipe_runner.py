@@ -17,7 +17,8 @@ import functools
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
-__all__ = ["presets_by_suite", "presets_for_task", "run_agent_recipe", "suite_preset", "task_suite", "train_overrides"]
+__all__ = ["presets_by_suite", "presets_for_task", "run_agent_recipe", "suite_preset", "task_suite",
+           "train_overrides"]
 
 
 def suite_preset(config_class: type, suite: str, *, data: Mapping[str, Any], **fields: Any) -> Any:
