@@ -2,7 +2,7 @@
 
     python recipes/compare_agents.py runs/dp4/adroit_*/seed* runs/dp3/adroit_*/seed* --a dp4 --b dp3
     python recipes/compare_agents.py runs/dp*/adroit_hammer/seed* --a dp4 --b dp3 --key success_any --out_dir runs/tables/x
-    python recipes/compare_agents.py --viewshift runs/door6000_reported --a dp4 --b dp3    # re-evaluated checkpoints
+    python recipes/compare_agents.py --viewshift runs/viewshift/a runs/viewshift/b --a dp4 --b dp3   # re-evaluations
 
 Reads each run's final evaluation (per-episode outcomes, ``agents.bootstrap``), groups runs by task, and prints one
 row per task plus the mean over tasks: both agents' success, the difference in points, its bootstrap interval
